@@ -1,0 +1,1 @@
+"""Estimator, MPC, trajectory generation, supervisor and safety. Knows nothing of CAN or images."""

@@ -1,0 +1,40 @@
+"""Values the control layer produces: state estimates and stage commands (DESIGN.md §4)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+
+class TrackingStatus(str, Enum):
+    TRACKING = "tracking"
+    SEARCHING = "searching"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class StateEstimate:
+    """Fused tip estimate at time t: position (m, in W), velocity (m/s), 3x3 position covariance."""
+
+    t: float
+    tip_position: np.ndarray
+    tip_velocity: np.ndarray
+    covariance: np.ndarray
+    status: TrackingStatus
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """1-sigma position uncertainty per axis (m)."""
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+
+@dataclass(frozen=True)
+class StageCommand:
+    """Setpoint for one axis at time t: position (m) with velocity/acceleration feed-forward."""
+
+    t: float
+    axis: str
+    position: float
+    velocity: float = 0.0
+    acceleration: float = 0.0

@@ -1,0 +1,1 @@
+"""Simulated bench: the world (needle, tissue, probe stage) and the ultrasound renderer."""

@@ -1,0 +1,1 @@
+"""MambaXCTrack tip tracker, streaming tracker API, datasets, training and evaluation."""

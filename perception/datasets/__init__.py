@@ -1,0 +1,1 @@
+"""Datasets: the GOT-10k folder format (reader and writer)."""

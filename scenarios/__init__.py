@@ -1,0 +1,1 @@
+"""Scenario files, the closed-loop runner, run metrics and reports."""
