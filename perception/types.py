@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 from needle.geometry import box_centre
 
@@ -25,3 +26,15 @@ class TipObservation:
     @property
     def t_arrival(self) -> float:
         return self.t_acquired + self.latency
+
+
+class TipTracker(Protocol):
+    """What every tracker offers (the learned one and the baselines): initialise on a frame with the
+    ground-truth box, then one TipObservation per frame. Frames need `.image` (H x W uint8) and
+    `.t_acquired`."""
+
+    name: str
+
+    def init(self, frame, box) -> None: ...
+
+    def track(self, frame) -> TipObservation: ...

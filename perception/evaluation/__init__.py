@@ -1,0 +1,1 @@
+"""Evaluation: pysot-style metrics, tracker runs over datasets, the paper's tables and plots."""
