@@ -133,24 +133,31 @@ def _mean_sd(errors) -> tuple[float | None, float | None]:
     return float(np.mean(errors)), float(np.std(errors))
 
 
-def mean_scores(per_sequence: list[Scores]) -> Scores:
-    """pysot-style aggregate: the mean over sequences of each metric and curve (empty ones skipped)."""
+def mean_scores(per_sequence: list[Scores], by_frames: bool = False) -> Scores:
+    """Aggregate per-sequence scores: pysot-style mean over sequences (every video weighs the same),
+    or, with `by_frames`, weighted by frame count (for subsets that few sequences contain).
+    The tip error always pools all frames. Empty sequences are skipped."""
     scored = [s for s in per_sequence if s.frames > 0]
     if not scored:
         return score(np.zeros((0, 4)), np.zeros((0, 4)))
+    weights = np.array([s.frames if by_frames else 1 for s in scored], dtype=float)
+    weights /= weights.sum()
+
+    def mean(values):
+        return weights @ np.asarray(values, dtype=float)
 
     with_mm = [s.tip_errors_mm for s in scored if s.tip_errors_mm is not None]
     pooled_mm = np.concatenate(with_mm) if with_mm else None
     mm_mean, mm_sd = _mean_sd(pooled_mm)
     return Scores(
         frames=sum(s.frames for s in scored),
-        auc=float(np.mean([s.auc for s in scored])),
-        precision=float(np.mean([s.precision for s in scored])),
-        norm_precision=float(np.mean([s.norm_precision for s in scored])),
+        auc=float(mean([s.auc for s in scored])),
+        precision=float(mean([s.precision for s in scored])),
+        norm_precision=float(mean([s.norm_precision for s in scored])),
         tip_error_mm_mean=mm_mean,
         tip_error_mm_sd=mm_sd,
-        success_curve=tuple(np.mean([s.success_curve for s in scored], axis=0).tolist()),
-        precision_curve=tuple(np.mean([s.precision_curve for s in scored], axis=0).tolist()),
-        norm_precision_curve=tuple(np.mean([s.norm_precision_curve for s in scored], axis=0).tolist()),
+        success_curve=tuple(mean([s.success_curve for s in scored]).tolist()),
+        precision_curve=tuple(mean([s.precision_curve for s in scored]).tolist()),
+        norm_precision_curve=tuple(mean([s.norm_precision_curve for s in scored]).tolist()),
         tip_errors_mm=pooled_mm,
     )

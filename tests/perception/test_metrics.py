@@ -59,3 +59,10 @@ def test_groups_average_per_sequence_and_pool_mm():
     assert group.precision == pytest.approx(0.5)          # per-sequence mean, empty one skipped
     assert group.tip_error_mm_mean == pytest.approx(50 / 4)  # pooled over the 4 frames
     assert group.frames == 4
+
+
+def test_frame_weighted_groups():
+    gt = boxes_at([[50, 50]] * 3)
+    good = score(gt, gt)
+    bad = score(boxes_at([[100, 50]]), gt[:1])
+    assert mean_scores([good, bad], by_frames=True).precision == pytest.approx(3 / 4)

@@ -1,0 +1,139 @@
+"""Evaluation outputs: metrics.json, the paper-style tables (percent) and success/precision plots."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from needle.perception.evaluation.metrics import IOU_THRESHOLDS, PRECISION_THRESHOLDS_PX, Scores
+from needle.perception.evaluation.runner import TrackerResult
+
+CASES = ("in_plane_static", "in_plane_moving", "out_of_plane")
+CASE_TITLES = {"in_plane_static": "In-plane (static)", "in_plane_moving": "In-plane (moving)",
+               "out_of_plane": "Out-of-plane", "all": "All"}
+
+
+def to_json(results: dict[str, TrackerResult], info: dict) -> dict:
+    """Fractions (0..1) and mm, as DESIGN.md §5 asks; per-frame arrays left out."""
+    payload = {"info": info, "trackers": {}}
+    for name, result in results.items():
+        payload["trackers"][name] = {
+            "fps": result.fps,
+            "overall": result.overall.summary(),
+            "invisible": result.invisible.summary(),
+            "per_medium": {k: v.summary() for k, v in result.per_medium.items()},
+            "per_category": {k: v.summary() for k, v in result.per_category.items()},
+            "per_sequence": {k: v.summary() for k, v in result.per_sequence.items()},
+            "curves": {"success": list(result.overall.success_curve),
+                       "precision": list(result.overall.precision_curve),
+                       "norm_precision": list(result.overall.norm_precision_curve)},
+        }
+    return payload
+
+
+def write_json(path: Path, payload: dict) -> None:
+    """Strict JSON: undefined values (e.g. no invisible frames) are written as null, not NaN."""
+    path.write_text(json.dumps(_finite(payload), indent=2, allow_nan=False) + "\n")
+
+
+def _finite(value):
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def _pct(value) -> str:
+    return "  -  " if value is None or not np.isfinite(value) else f"{100 * value:5.1f}"
+
+
+def _mm(scores: Scores) -> str:
+    if scores.tip_error_mm_mean is None:
+        return "     -     "
+    return f"{scores.tip_error_mm_mean:4.2f}±{scores.tip_error_mm_sd:4.2f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(str(r[i])) for r in [header] + rows) for i in range(len(header))]
+    line = lambda cells: "  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def table_one(results: dict[str, TrackerResult]) -> str:
+    """Paper Table I layout: medium x case, each AUC / P_norm / P (percent), then the mean."""
+    groups = sorted({key for r in results.values() for key in r.per_category})
+    header = ["Method"]
+    for key in groups:
+        medium, case = key.split("/")
+        short = CASE_TITLES.get(case, case)
+        header += [f"{medium} {short} AUC", "Pn", "P"]
+    header += ["Mean AUC", "Pn", "P"]
+    rows = []
+    for name, result in results.items():
+        row = [name]
+        for key in groups:
+            s = result.per_category.get(key)
+            row += [_pct(s.auc), _pct(s.norm_precision), _pct(s.precision)] if s else ["-", "-", "-"]
+        o = result.overall
+        row += [_pct(o.auc), _pct(o.norm_precision), _pct(o.precision)]
+        rows.append(row)
+    return "Table I: success AUC / normalised precision P_norm / precision P (%)\n" + _table(header, rows)
+
+
+def table_two(results: dict[str, TrackerResult]) -> str:
+    """Paper Table II layout: tip error mm (mean ± SD) per medium and overall, and frames/s."""
+    media = sorted({m for r in results.values() for m in r.per_medium})
+    header = ["Method"] + [f"{m} (mm)" for m in media] + ["Mean (mm)", "FPS"]
+    rows = []
+    for name, result in results.items():
+        rows.append([name] + [_mm(result.per_medium[m]) if m in result.per_medium else "-" for m in media]
+                    + [_mm(result.overall), f"{result.fps:.1f}"])
+    return "Table II: tip error (mm, mean ± SD) and speed\n" + _table(header, rows)
+
+
+def table_invisible(results: dict[str, TrackerResult]) -> str:
+    header = ["Method", "frames", "AUC", "Pn", "P", "tip error (mm)"]
+    rows = [[name, str(r.invisible.frames), _pct(r.invisible.auc), _pct(r.invisible.norm_precision),
+             _pct(r.invisible.precision), _mm(r.invisible)] for name, r in results.items()]
+    return "Tip-invisible frames (absence.label = 1)\n" + _table(header, rows)
+
+
+def all_tables(results: dict[str, TrackerResult]) -> str:
+    return "\n\n".join([table_one(results), table_two(results), table_invisible(results)])
+
+
+def plot_curves(results: dict[str, TrackerResult], out_dir: Path) -> list[Path]:
+    """success.png (IoU threshold vs success rate, AUC in the legend) and precision.png (0..50 px)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for kind in ("success", "precision"):
+        figure, axes = plt.subplots(figsize=(5, 4), dpi=120)
+        for name, result in results.items():
+            o = result.overall
+            if kind == "success":
+                axes.plot(IOU_THRESHOLDS, o.success_curve, label=f"{name} [{100 * o.auc:.1f}]")
+            else:
+                axes.plot(PRECISION_THRESHOLDS_PX, o.precision_curve, label=f"{name} [{100 * o.precision:.1f}]")
+        if kind == "success":
+            axes.set(xlabel="IoU threshold", ylabel="success rate", title="Success plot (AUC)")
+        else:
+            axes.axvline(20, color="grey", lw=0.8, ls=":")
+            axes.set(xlabel="centre error threshold (px)", ylabel="precision", title="Precision plot (P at 20 px)")
+        axes.set_ylim(0, 1.02)
+        axes.grid(alpha=0.3)
+        axes.legend(loc="lower right" if kind == "precision" else "upper right", fontsize=8)
+        figure.tight_layout()
+        path = out_dir / f"{kind}.png"
+        figure.savefig(path)
+        plt.close(figure)
+        paths.append(path)
+    return paths

@@ -1,0 +1,120 @@
+"""Run trackers over dataset sequences and score them: overall, per sequence, per category
+(medium x case, as the paper's Table I), per medium (Table II) and on tip-invisible frames."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from needle.drivers.types import Frame
+from needle.geometry import ImageGeometry
+from needle.perception.datasets.got10k import Sequence
+from needle.perception.evaluation.metrics import Scores, mean_scores, score
+from needle.perception.types import TipTracker
+
+TrackerFactory = Callable[[], TipTracker]
+UNCATEGORISED = "all"
+
+
+@dataclass(frozen=True)
+class SequenceRun:
+    """One tracker's boxes on one sequence. Index 0 is the initialisation frame (given, not scored)."""
+
+    sequence: str
+    categories: dict
+    boxes: np.ndarray
+    confidences: np.ndarray
+    track_seconds: float
+
+
+@dataclass
+class TrackerResult:
+    name: str
+    runs: list[SequenceRun] = field(default_factory=list)
+    overall: Scores | None = None
+    per_sequence: dict[str, Scores] = field(default_factory=dict)
+    per_category: dict[str, Scores] = field(default_factory=dict)
+    per_medium: dict[str, Scores] = field(default_factory=dict)
+    invisible: Scores | None = None
+
+    @property
+    def fps(self) -> float:
+        frames = sum(len(r.boxes) - 1 for r in self.runs)
+        seconds = sum(r.track_seconds for r in self.runs)
+        return frames / seconds if seconds > 0 else float("nan")
+
+
+def frames_of(sequence: Sequence) -> Iterable[Frame]:
+    """The sequence's stored images as Frames on the recorded clock (fps from meta, else 30)."""
+    fps = sequence.fps or 30.0
+    spacing = sequence.mm_per_px
+    for index in range(len(sequence)):
+        image = sequence.load_image(index)
+        h, w = image.shape
+        geometry = (ImageGeometry(w, h, spacing[0] * 1e-3, spacing[1] * 1e-3) if spacing
+                    else ImageGeometry(w, h))
+        raw = int(sequence.raw_index[index])
+        yield Frame(image=image, t_acquired=raw / fps, geometry=geometry, source_id=sequence.name, index=raw)
+
+
+def run_sequence(tracker: TipTracker, sequence: Sequence) -> SequenceRun:
+    boxes = np.zeros((len(sequence), 4))
+    confidences = np.ones(len(sequence))
+    seconds = 0.0
+    for index, frame in enumerate(frames_of(sequence)):
+        if index == 0:
+            tracker.init(frame, tuple(sequence.boxes[0]))
+            boxes[0] = sequence.boxes[0]
+            continue
+        start = time.perf_counter()
+        observation = tracker.track(frame)
+        seconds += time.perf_counter() - start
+        boxes[index] = observation.box
+        confidences[index] = observation.confidence
+    return SequenceRun(sequence.name, sequence.categories, boxes, confidences, seconds)
+
+
+def category_of(categories: dict) -> tuple[str, str]:
+    return (str(categories.get("medium", UNCATEGORISED)), str(categories.get("case", UNCATEGORISED)))
+
+
+def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence]) -> TrackerResult:
+    result = TrackerResult(name=name, runs=runs)
+    by_category: dict[str, list[Scores]] = {}
+    by_medium: dict[str, list[Scores]] = {}
+    invisible = []
+    for run in runs:
+        sequence = sequences[run.sequence]
+        scored = np.ones(len(sequence), dtype=bool)
+        scored[0] = False   # the initialisation frame is not scored
+        scores = score(run.boxes, sequence.boxes, sequence.mm_per_px, mask=scored)
+        result.per_sequence[run.sequence] = scores
+        medium, case = category_of(run.categories)
+        by_category.setdefault(f"{medium}/{case}", []).append(scores)
+        by_medium.setdefault(medium, []).append(scores)
+        invisible.append(score(run.boxes, sequence.boxes, sequence.mm_per_px, mask=scored & sequence.absent))
+    result.overall = mean_scores(list(result.per_sequence.values()))
+    result.per_category = {k: mean_scores(v) for k, v in sorted(by_category.items())}
+    result.per_medium = {k: mean_scores(v) for k, v in sorted(by_medium.items())}
+    # Few sequences have invisible frames, so that subset pools frames rather than averaging videos.
+    result.invisible = mean_scores(invisible, by_frames=True)
+    return result
+
+
+def evaluate(trackers: dict[str, TrackerFactory], sequences: list[Sequence],
+             progress: Callable[[str, str], None] | None = None) -> dict[str, TrackerResult]:
+    """Run every tracker on every sequence (same frames for all) and score them."""
+    by_name = {s.name: s for s in sequences}
+    if len(by_name) != len(sequences):
+        raise ValueError("sequence names must be unique")
+    results = {}
+    for name, factory in trackers.items():
+        runs = []
+        for sequence in sequences:
+            if progress:
+                progress(name, sequence.name)
+            runs.append(run_sequence(factory(), sequence))
+        results[name] = score_runs(name, runs, by_name)
+    return results
