@@ -1,0 +1,165 @@
+"""The run's append-only log: MCAP (read by Foxglove and ROS 2 tools) with one JSON channel per topic.
+
+Crash safety: messages go into compressed chunks that are closed and written to disk on every
+`flush()` (the runner flushes each control cycle or at a fixed wall-clock interval, and fsyncs
+at a slower rate). A process killed with SIGKILL therefore leaves a file whose every flushed chunk
+reads back; `read_run_log` reads such a truncated file up to its last complete record.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import os
+import struct
+import time
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import StreamReader
+from mcap.records import Channel, Message, Schema
+from mcap.writer import CompressionType, Writer
+
+from needle.errors import DataError, UserError
+
+PROFILE = "needle-run"
+LOG_NAME = "log.mcap"
+
+
+class LogStorageError(UserError):
+    """The log cannot be written (disk full, read-only, removed): the run must stop safely."""
+
+
+class LogRecord(NamedTuple):
+    topic: str
+    t: float
+    payload: dict
+
+
+def to_plain(value: Any) -> Any:
+    """Dataclasses, enums, numpy values -> JSON-ready Python values (NaN/inf -> None)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value if not isinstance(value, enum.Flag) or value.name is None else value.name
+    if isinstance(value, dict):
+        return {str(k): to_plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_plain(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        return value if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+class RunLog:
+    """Append-only writer. `write(topic, t, payload)` then `flush()` at the cadence of the caller."""
+
+    def __init__(self, path: str | Path, metadata: dict | None = None, fsync_interval_s: float = 1.0):
+        self.path = Path(path)
+        if self.path.exists():
+            raise UserError(f"{self.path}: a log already exists there (runs never overwrite each other)")
+        try:
+            self._file = open(self.path, "xb")
+        except OSError as exc:
+            raise LogStorageError(f"{self.path}: cannot create the run log ({exc.strerror})") from None
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+        self._channels: dict[str, int] = {}
+        self._schema_id = 0
+        self._sequence = 0
+        self._fsync_interval = fsync_interval_s
+        self._last_fsync = time.monotonic()
+        self._closed = False
+        self._guard(lambda: self._start(metadata or {}))
+
+    def _start(self, metadata: dict) -> None:
+        self._writer.start(profile=PROFILE, library="needle")
+        self._schema_id = self._writer.register_schema(
+            name="needle.Record", encoding="jsonschema",
+            data=json.dumps({"type": "object"}).encode())
+        if metadata:
+            self._writer.add_metadata("run", {k: json.dumps(to_plain(v)) for k, v in metadata.items()})
+        self.flush()
+
+    def _guard(self, action):
+        try:
+            return action()
+        except OSError as exc:
+            raise LogStorageError(f"{self.path}: writing the run log failed ({exc.strerror or exc})") from None
+
+    def _channel(self, topic: str) -> int:
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=self._schema_id)
+            self._channels[topic] = channel
+        return channel
+
+    def write(self, topic: str, t: float, payload: Any) -> None:
+        if self._closed:
+            raise LogStorageError(f"{self.path}: log already closed")
+        data = json.dumps(to_plain(payload), allow_nan=False, separators=(",", ":")).encode()
+        stamp = max(0, int(round(t * 1e9)))
+        self._sequence += 1
+        self._guard(lambda: self._writer.add_message(self._channel(topic), log_time=stamp, data=data,
+                                                     publish_time=stamp, sequence=self._sequence))
+
+    def flush(self) -> None:
+        """Close the current chunk and push it to the OS; fsync at most every `fsync_interval_s`."""
+        def act():
+            self._writer.flush()
+            now = time.monotonic()
+            if now - self._last_fsync >= self._fsync_interval:
+                os.fsync(self._file.fileno())
+                self._last_fsync = now
+        self._guard(act)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            raise LogStorageError(f"{self.path}: finishing the run log failed ({exc.strerror or exc})") from None
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> "RunLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_run_log(path: str | Path) -> Iterator[LogRecord]:
+    """Every readable message, in file order. A file cut short by a crash ends at its last complete
+    record (what was flushed is kept); a file that is not MCAP at all is a DataError."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no run log there")
+    topics: dict[int, str] = {}
+    with open(path, "rb") as handle:
+        try:
+            reader = StreamReader(handle, skip_magic=False)
+            for record in reader.records:
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    yield LogRecord(topics.get(record.channel_id, "?"), record.log_time * 1e-9,
+                                    json.loads(record.data))
+                elif isinstance(record, Schema):
+                    continue
+        except (McapError, EOFError, ValueError, struct.error, json.JSONDecodeError) as exc:
+            if not topics:
+                raise DataError(f"{path}: not a readable MCAP run log ({exc})") from None
+            return  # truncated tail (crash before the last flush): the rest is intact
