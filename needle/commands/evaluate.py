@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _model_factory(checkpoint: Path | None):
-    from needle.perception.tracker import Tracker, default_checkpoint
+    from needle.perception.shipped import default_checkpoint
+    from needle.perception.tracker import Tracker
 
     path = checkpoint or default_checkpoint()
     if not Path(path).is_file():
@@ -59,7 +60,7 @@ def tracker_factories(specs: list[str] | None, checkpoint: Path | None, ablation
         else:
             raise UserError(f"--tracker {spec}: unknown tracker (use ncc, mambaxctrack or LABEL=CHECKPOINT)")
     if not explicit:
-        from needle.perception.tracker import shipped_baselines
+        from needle.perception.shipped import shipped_baselines
 
         for label, path in shipped_baselines().items():
             factories[label] = _model_factory(path)

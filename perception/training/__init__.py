@@ -1,0 +1,1 @@
+"""Training: the paper's recipe and a CPU-sized lite recipe, samples, loss, DDP-ready trainer."""
