@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from typing import Optional
 
 import numpy as np
 
@@ -22,6 +23,8 @@ class StateEstimate:
     tip_velocity: np.ndarray
     covariance: np.ndarray
     status: TrackingStatus
+    # true tip minus encoder-kinematic tip (bending, axial lag), m in W; None if not estimated
+    kinematic_offset: Optional[np.ndarray] = None
 
     @property
     def sigma(self) -> np.ndarray:

@@ -1,0 +1,179 @@
+"""The control layer as the scenario runner sees it: estimator -> supervisor -> MPC -> safety ->
+ruckig -> safety -> StageCommands. Feed it encoder samples, frame times and tip observations as they
+arrive; call `plan(t)` at the frame rate (the MPC step) and `cycle(t)` at the drive cycle rate.
+
+Every mode change, gated observation, solver failure and fault lands in `events` (and the
+`on_event` callback), so the runner can log them as they happen.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Optional
+
+import numpy as np
+
+from needle.errors import DataError
+from needle.events import Event
+from needle.geometry import ImageGeometry
+from needle.perception.types import TipObservation
+
+from needle.control.config import ControlConfig
+from needle.control.encoder_history import EncoderSample
+from needle.control.estimator import ObservationResult, TipEstimator
+from needle.control.mpc import AXES, MPCProblem, MPCResult, NeedleProbeMPC
+from needle.control.safety import InputTimes, SafetyMonitor
+from needle.control.supervisor import MOTION_MODES, Intent, Mode, StageState, Supervisor, Trigger
+from needle.control.trajectory import TrajectoryGenerator
+from needle.control.types import StageCommand, StateEstimate, TrackingStatus
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """What one frame-rate step decided (for logs, overlays and metrics)."""
+
+    t: float
+    mode: Mode
+    estimate: Optional[StateEstimate]
+    intent: Intent
+    mpc: MPCResult
+    remaining: float          # along-path distance from the estimated tip to the target, m
+    lateral_miss: float       # distance from the target to the insertion line through the tip, m
+    faults: tuple
+    mpc_problem: MPCProblem   # what the MPC was asked (for logs and replay)
+
+
+class ControlLoop:
+    def __init__(self, config: ControlConfig, geometry: ImageGeometry | None = None,
+                 mpc: Optional[NeedleProbeMPC] = None, on_event: Optional[Callable[[Event], None]] = None):
+        self.config = config
+        self.events: list[Event] = []
+        self.on_event = on_event
+        self.estimator = TipEstimator(config, geometry, self._emit)
+        self.supervisor = Supervisor(config, self._emit)
+        self.mpc = mpc if mpc is not None else NeedleProbeMPC(config, self._emit)
+        self.trajectory = TrajectoryGenerator(config, self._emit)
+        self.safety = SafetyMonitor(config, self._emit)
+        self._latest: dict[str, EncoderSample] = {}
+        self._frame_time: Optional[float] = None
+        self._tracker_time: Optional[float] = None
+        self._homed = False
+        self._started = False
+        self._estimate: Optional[StateEstimate] = None
+        self._mode_seen = Mode.IDLE
+
+    # ---------------------------------------------------------------- inputs
+    def add_encoder(self, sample: EncoderSample) -> None:
+        self.estimator.add_encoder(sample)
+        self._latest[sample.axis] = sample
+        status = getattr(sample, "status", None)
+        if status is not None and "HOMED" in (getattr(status, "name", "") or ""):
+            self._homed = all("HOMED" in (getattr(getattr(s, "status", None), "name", "") or "")
+                              for s in self._latest.values()) and len(self._latest) == len(AXES)
+
+    def set_homed(self, homed: bool) -> None:
+        """For drives whose encoder samples do not carry a HOMED flag."""
+        self._homed = bool(homed)
+
+    def add_frame(self, t_acquired: float) -> None:
+        self._frame_time = float(t_acquired) if self._frame_time is None else max(self._frame_time, t_acquired)
+
+    def add_observation(self, obs: TipObservation, now: float | None = None) -> ObservationResult:
+        arrival = obs.t_arrival if now is None else now
+        self._tracker_time = arrival if self._tracker_time is None else max(self._tracker_time, arrival)
+        return self.estimator.add_observation(obs, now)
+
+    def request(self, trigger: Trigger) -> None:
+        self.supervisor.request(trigger)
+
+    @property
+    def mode(self) -> Mode:
+        return self.supervisor.mode
+
+    # ----------------------------------------------------------------- steps
+    def plan(self, t: float) -> PlanStep:
+        """Frame-rate step: estimate, supervise, plan (MPC), check the plan, re-target ruckig."""
+        if len(self._latest) < len(AXES):
+            missing = [a for a in AXES if a not in self._latest]
+            raise DataError(f"control: no encoder sample yet for {', '.join(missing)}")
+        measured = {a: self._latest[a].position for a in AXES}
+        if not self._started:
+            self.safety.reset(t, measured)
+            self.trajectory.reset(measured)
+            self._started = True
+        estimate = self.estimator.estimate(t)
+        faults = self.safety.check_inputs(t, self.mode, InputTimes(
+            {a: self._latest[a].t for a in AXES}, self._frame_time, self._tracker_time))
+        for fault in faults:
+            self.supervisor.report_fault(fault)
+        stages = StageState(measured, {a: self._latest[a].velocity for a in AXES}, self._homed)
+        before = self.mode
+        intent = self.supervisor.step(t, stages, estimate)
+        if (before is Mode.QUICK_STOP and self.mode is Mode.IDLE) or (before is Mode.HOMING and self.mode is not before):
+            # after an operator reset, or after the drives homed themselves (they moved, we did
+            # not command them), setpoints restart from where the stages really are
+            self.safety.reset(t, measured)
+            self.trajectory.reset(measured)
+        if self.mode is Mode.SEARCH:
+            estimate = replace(estimate, status=TrackingStatus.SEARCHING)
+        self._estimate = estimate
+
+        inp = self.trajectory.input
+        start = {a: (inp.current_position[i], inp.current_velocity[i], inp.current_acceleration[i])
+                 for i, a in enumerate(AXES)}
+        target_depth = intent.needle_target_depth
+        if intent.needle_speed_bounds == (0.0, 0.0):
+            # holding: hold the setpoint, not the measured depth (which lags it by the following
+            # error; chasing it would make the needle creep)
+            target_depth = start["needle"][0]
+        problem = MPCProblem(np.array(inp.current_position), np.array(inp.current_velocity),
+                             np.array(inp.current_acceleration), estimate.tip_position,
+                             target_depth, self._overshoot_sign(intent, start["needle"][0]),
+                             intent.needle_speed_bounds, intent.probe_offsets, self.config.supervisor.probe_contact_z)
+        moving = self.mode in MOTION_MODES
+        result = self.mpc.solve(t, problem) if moving else self.mpc.fallback(t, problem, status="hold")
+        verdict = self.safety.check_plan(t + self.config.mpc.dt, self.mode, start, result.reference, estimate,
+                                         self.config.mpc.dt)
+        for fault in verdict.faults:
+            self.supervisor.report_fault(fault)
+        if moving and result.success and not verdict.faults and not self.safety.tripped:
+            hold = {a for a in AXES if a not in intent.moving_axes}
+            if intent.needle_speed_bounds == (0.0, 0.0):
+                hold.add("needle")
+            self.trajectory.set_target({a: (result.reference[a].position, result.reference[a].velocity,
+                                            result.reference[a].acceleration) for a in AXES}, hold=hold)
+        else:
+            self.trajectory.stop()
+        needle = self.supervisor.needle
+        return PlanStep(t, self.mode, estimate, intent, result,
+                        needle.along_path_distance(estimate.tip_position, self.supervisor.target),
+                        needle.lateral_miss(estimate.tip_position, self.supervisor.target),
+                        tuple(faults) + tuple(verdict.faults), problem)
+
+    def cycle(self, t: float) -> tuple[StageCommand, ...]:
+        """Drive-cycle step: next jerk-limited setpoints, checked by the safety layer."""
+        if not self._started:
+            raise RuntimeError("ControlLoop.plan(t) must run once before the first cycle")
+        proposed = self.trajectory.update(t)
+        verdict = self.safety.check_commands(t, self.mode, proposed, self._estimate, self.config.trajectory.cycle)
+        for fault in verdict.faults:
+            self.supervisor.report_fault(fault)
+        if self.safety.tripped:
+            # the safety layer owns the stop: keep the generator where the drives really are going
+            self.trajectory.reset({c.axis: c.position for c in verdict.commands},
+                                  {c.axis: c.velocity for c in verdict.commands})
+            self.trajectory.stop()
+        return verdict.commands
+
+    # ------------------------------------------------------------- internals
+    def _overshoot_sign(self, intent: Intent, depth: float) -> float:
+        if intent.mode is Mode.RETRACT:
+            return -1.0
+        if intent.mode is Mode.APPROACH:
+            return 1.0 if intent.needle_target_depth >= depth else -1.0
+        return 1.0
+
+    def _emit(self, event: Event) -> None:
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
+

@@ -1,0 +1,175 @@
+"""Run metrics (metrics.json), from the simulator's ground truth, which the controller never sees.
+
+Lengths are reported in millimetres (this is a user-facing file), times in seconds, fractions 0..1.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from needle.drivers.types import AXES
+from needle.events import Fault
+
+MM = 1e3
+RESTING_MODES = ("IDLE", "HOMING")
+
+
+def _stats(values) -> dict:
+    values = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    if values.size == 0:
+        return {"median": None, "p99": None, "max": None, "count": 0}
+    return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99)),
+            "max": float(values.max()), "count": int(values.size)}
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges where flags is True."""
+    runs, start = [], None
+    for i, flag in enumerate(flags):
+        if flag and start is None:
+            start = i
+        elif not flag and start is not None:
+            runs.append((start, i))
+            start = None
+    if start is not None:
+        runs.append((start, len(flags)))
+    return runs
+
+
+def targeting(tip: np.ndarray, target: np.ndarray, direction: np.ndarray) -> dict:
+    offset = tip - target
+    along = float(offset @ direction)                # + : beyond the target (overshoot)
+    total = float(np.linalg.norm(offset))
+    return {"along_path_mm": MM * along, "along_path_abs_mm": MM * abs(along), "total_mm": MM * total,
+            "lateral_mm": MM * float(np.sqrt(max(total ** 2 - along ** 2, 0.0)))}
+
+
+def tracking_losses(t, absent, status) -> list[dict]:
+    """One entry per stretch where the tip is invisible (ground truth): how long until the estimator
+    noticed (status no longer 'tracking') and how long after the tip was visible again it tracked."""
+    events = []
+    for start, end in _runs(absent):
+        t_start = t[start]
+        detected = next((t[i] for i in range(start, len(t)) if status[i] != "tracking"), None)
+        visible_again = t[end] if end < len(t) else None
+        reacquired = None
+        if visible_again is not None:
+            reacquired = next((t[i] for i in range(end, len(t)) if status[i] == "tracking"), None)
+        events.append({"t_start": float(t_start), "duration_s": float((visible_again or t[-1]) - t_start),
+                       "detection_delay_s": None if detected is None else float(detected - t_start),
+                       "time_to_reacquire_s": None if reacquired is None or visible_again is None
+                       else float(reacquired - visible_again)})
+    return events
+
+
+def limit_report(cycles: dict, limits, tolerance: float = 1e-6, rate_tolerance: float = 1e-3) -> tuple[int, dict]:
+    """Violations counted from the stage positions the world reached and the commanded setpoints."""
+    if not cycles.get("t"):
+        return 0, {}
+    t = np.asarray(cycles["t"])
+    pos, vel = np.asarray(cycles["pos"]), np.asarray(cycles["vel"])
+    cmd_vel, cmd_acc = np.asarray(cycles["cmd_vel"], dtype=float), np.asarray(cycles["cmd_acc"], dtype=float)
+    dt = np.diff(t)
+    violations = 0
+    per_axis = {}
+    for k, axis in enumerate(AXES):
+        limit = getattr(limits, axis)
+        jerk = np.abs(np.diff(cmd_acc[:, k]) / np.where(dt > 0, dt, np.nan)) if len(t) > 1 else np.array([])
+        jerk = jerk[np.isfinite(jerk)]
+        out_of_range = int(np.sum((pos[:, k] < limit.position_min - tolerance) | (pos[:, k] > limit.position_max + tolerance)))
+        too_fast = int(np.sum(np.abs(vel[:, k]) > limit.max_velocity * (1 + rate_tolerance)))
+        cmd_too_fast = int(np.nansum(np.abs(cmd_vel[:, k]) > limit.max_velocity * (1 + rate_tolerance)))
+        cmd_too_hard = int(np.nansum(np.abs(cmd_acc[:, k]) > limit.max_acceleration * (1 + rate_tolerance)))
+        too_jerky = int(np.sum(jerk > limit.max_jerk * (1 + rate_tolerance)))
+        count = out_of_range + too_fast + cmd_too_fast + cmd_too_hard + too_jerky
+        violations += count
+        per_axis[axis] = {
+            "violations": count,
+            "position_mm": [MM * float(pos[:, k].min()), MM * float(pos[:, k].max())],
+            "position_limits_mm": [MM * limit.position_min, MM * limit.position_max],
+            "max_velocity_mm_s": MM * float(np.abs(vel[:, k]).max()),
+            "max_command_velocity_mm_s": MM * float(np.nanmax(np.abs(cmd_vel[:, k]))) if np.isfinite(cmd_vel[:, k]).any() else 0.0,
+            "velocity_limit_mm_s": MM * limit.max_velocity,
+            "max_command_acceleration_mm_s2": MM * float(np.nanmax(np.abs(cmd_acc[:, k]))) if np.isfinite(cmd_acc[:, k]).any() else 0.0,
+            "acceleration_limit_mm_s2": MM * limit.max_acceleration,
+            "max_command_jerk_mm_s3": MM * float(jerk.max()) if jerk.size else 0.0,
+            "jerk_limit_mm_s3": MM * limit.max_jerk,
+        }
+    depth_limit = limits.insertion_depth_limit
+    too_deep = int(np.sum(pos[:, 0] > depth_limit + tolerance))
+    violations += too_deep
+    per_axis["needle"]["beyond_insertion_depth_limit"] = too_deep
+    return violations, per_axis
+
+
+def run_metrics(recorder, end_reason: str) -> dict:
+    s = recorder.series
+    scenario, control, world = recorder.scenario, recorder.control_config, recorder.world
+    if not s.get("t"):
+        return {"end_reason": end_reason, "frames": 0}
+    t = np.asarray(s["t"])
+    truth, estimate = np.asarray(s["truth"]), np.asarray(s["estimate"])
+    modes = s["mode"]
+    status = s["status"]
+    absent = np.asarray(s["absent"], dtype=bool)
+    active = np.array([m not in RESTING_MODES for m in modes])
+    target = np.asarray(control.supervisor.target)
+    direction = np.asarray(control.needle.direction)
+    direction = direction / np.linalg.norm(direction)
+
+    error = np.linalg.norm(estimate - truth, axis=1)
+    finite = np.isfinite(error)
+    elevation = np.abs(np.asarray(s["elevation"]))
+    half_width = scenario.world.beam_half_width
+    geometry = world.geometry
+    lateral = np.abs(np.asarray(s["tip_px"])[:, 0] - geometry.width_px / 2.0) * geometry.spacing_x
+
+    timeline = []
+    for time_point, mode in zip(t, modes):
+        if not timeline or timeline[-1]["mode"] != mode:
+            timeline.append({"t": float(time_point), "mode": mode})
+    violations, per_axis = limit_report(recorder.cycles, control.limits,
+                                        control.safety.position_tolerance, control.safety.rate_tolerance)
+    frame_compute = [a + b for a, b in zip(recorder.timings["tracker"], recorder.timings["plan"])]
+    frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
+    faults = [e for e in recorder.events if isinstance(e, Fault)]
+    losses = tracking_losses(t, absent, status)
+    window = active & finite
+    return {
+        "scenario": scenario.name,
+        "end_reason": end_reason,
+        "duration_s": float(t[-1]),
+        "frames": int(len(t)),
+        "final_mode": modes[-1],
+        "targeting": targeting(truth[-1], target, direction),
+        "target_mm": [MM * float(v) for v in target],
+        "tip_in_beam_fraction": float(np.mean(elevation[active] <= half_width)) if active.any() else None,
+        "beam_half_width_mm": MM * half_width,
+        "lateral_centring_mm": {"mean": MM * float(lateral[active].mean()) if active.any() else None,
+                                "max": MM * float(lateral[active].max()) if active.any() else None},
+        "estimate_error_mm": {
+            "rms": MM * float(np.sqrt(np.mean(error[window] ** 2))) if window.any() else None,
+            "max": MM * float(error[window].max()) if window.any() else None,
+            "invisible_rms": MM * float(np.sqrt(np.mean(error[window & absent] ** 2))) if (window & absent).any() else None,
+            "invisible_max": MM * float(error[window & absent].max()) if (window & absent).any() else None,
+        },
+        "tracking_losses": losses,
+        "mode_timeline": timeline,
+        "limit_violations": violations,
+        "axes": per_axis,
+        "compute_s": {name: _stats(values) for name, values in recorder.timings.items()},
+        "deadline_misses": {"frame": frame_misses, **recorder.deadline_misses},
+        "clock": scenario.clock.mode,
+        "transport": scenario.drives.transport,
+        "tracker": scenario.tracker.kind,
+        "estimator": scenario.compare.estimator,
+        "faults": [{"t": f.t, "source": f.source, "code": f.code, "message": f.message, "reaction": f.reaction}
+                   for f in faults],
+        "event_counts": _counts(e.code for e in recorder.events),
+    }
+
+
+def _counts(codes) -> dict:
+    counts: dict[str, int] = {}
+    for code in codes:
+        counts[code] = counts.get(code, 0) + 1
+    return dict(sorted(counts.items()))

@@ -1,0 +1,140 @@
+"""What a run leaves behind: the append-only log, metrics.json, report.png and the overlay video.
+
+The recorder is the runner's only writer. Series for the metrics are kept in memory as plain lists
+(one entry per frame and per drive cycle); the log gets every record as it happens and is flushed
+at the frame rate, so a crash loses at most the frames since the last flush.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from needle.drivers.types import AXES
+from needle.events import Event, Fault
+from needle.scenarios.runlog import LOG_NAME, RunLog, to_plain
+
+METRICS = "metrics.json"
+REPORT = "report.png"
+VIDEO = "overlay.mp4"
+SCENARIO = "scenario.json"
+
+
+class RunRecorder:
+    def __init__(self, out: Path, scenario, control_config, world):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.scenario = scenario
+        self.control_config = control_config
+        self.world = world
+        (self.out / SCENARIO).write_text(json.dumps({"scenario": scenario.model_dump(mode="json"),
+                                                     "control": control_config.model_dump(mode="json")}, indent=2))
+        self.log = RunLog(self.out / LOG_NAME, metadata={"scenario": scenario.model_dump(mode="json"),
+                                                          "control": control_config.model_dump(mode="json"),
+                                                          "seed": scenario.seed})
+        self.events: list[Event] = []
+        self.frames = 0
+        self.series: dict[str, list] = {}
+        self.cycles: dict[str, list] = {}
+        self.timings: dict[str, list[float]] = {"tracker": [], "plan": [], "mpc": [], "cycle": []}
+        self.deadline_misses: dict[str, int] = {"drive_cycle": 0, "frame": 0}
+        self.observations: list[dict] = []
+        self._video = None
+        self._storage_error: Exception | None = None
+
+    # ------------------------------------------------------------------------- log
+    def _write(self, topic: str, t: float, payload) -> None:
+        self.log.write(topic, t, payload)
+
+    def journal(self, kind: str, t: float, payload) -> None:
+        """Inputs and decisions of the control layer, in call order (what `needle replay` re-feeds)."""
+        self._write(f"control/{kind}", t, payload)
+        if kind == "cycle":
+            self._cycle(t, payload["commands"])
+
+    def event(self, event: Event) -> None:
+        self.events.append(event)
+        payload = to_plain(event) | {"kind": type(event).__name__}
+        self._write("events", event.t, payload)
+
+    def observation(self, observation, result) -> None:
+        self.observations.append({"t": observation.t_acquired, "confidence": observation.confidence,
+                                  "outcome": getattr(getattr(result, "outcome", None), "value", str(result))})
+
+    def timing(self, name: str, seconds: float) -> None:
+        self.timings.setdefault(name, []).append(float(seconds))
+
+    def cycle_time(self, seconds: float, period: float) -> None:
+        self.timings["cycle"].append(float(seconds))
+
+    def deadline_miss(self, what: str, late_by: float) -> None:
+        self.deadline_misses[what] = self.deadline_misses.get(what, 0) + 1
+
+    def flush(self) -> None:
+        self.log.flush()
+
+    # ---------------------------------------------------------------- series
+    def _append(self, table: dict, **values) -> None:
+        for key, value in values.items():
+            table.setdefault(key, []).append(value)
+
+    def _cycle(self, t: float, commands) -> None:
+        axes = self.world.axes
+        self._append(self.cycles, t=t,
+                     cmd_pos=[c.position for c in commands] if len(commands) == len(AXES) else [np.nan] * 4,
+                     cmd_vel=[c.velocity for c in commands] if len(commands) == len(AXES) else [np.nan] * 4,
+                     cmd_acc=[c.acceleration for c in commands] if len(commands) == len(AXES) else [np.nan] * 4,
+                     pos=[axes[a].position for a in AXES], vel=[axes[a].velocity for a in AXES])
+
+    def frame(self, t: float, frame, observation, step, truth, world) -> None:
+        self.frames += 1
+        estimate = step.estimate
+        est = estimate.tip_position if estimate is not None else np.full(3, np.nan)
+        sigma = estimate.sigma if estimate is not None else np.full(3, np.nan)
+        pose = world.probe_pose()
+        est_px = world.geometry.probe_to_pixel(pose.world_to_probe(est)) if estimate is not None else (np.nan, np.nan)
+        self._append(self.series, t=t, mode=step.mode.value,
+                     status=estimate.status.value if estimate is not None else "none",
+                     truth=list(truth.tip_world), estimate=[float(v) for v in est], sigma=[float(v) for v in sigma],
+                     elevation=truth.elevation_offset, visibility=truth.visibility, absent=truth.absent,
+                     in_view=truth.in_view, tip_px=list(truth.tip_px), est_px=[float(v) for v in est_px],
+                     box=list(observation.box) if observation is not None else [np.nan] * 4,
+                     confidence=observation.confidence if observation is not None else np.nan,
+                     frame=frame is not None, remaining=step.remaining, lateral_miss=step.lateral_miss,
+                     mpc_ok=bool(step.mpc.success))
+        self._write("truth/frame", t, {"tip": truth.tip_world, "tip_px": truth.tip_px, "box": truth.box,
+                                       "elevation": truth.elevation_offset, "visibility": truth.visibility,
+                                       "absent": truth.absent, "probe": [pose.x, pose.y, pose.z],
+                                       "depth": truth.encoder_depth})
+        self._write("control/estimate", t, {"mode": step.mode.value, "estimate": estimate,
+                                            "remaining": step.remaining, "lateral_miss": step.lateral_miss,
+                                            "mpc": {"success": step.mpc.success, "status": step.mpc.status,
+                                                    "solve_time": step.mpc.solve_time}})
+        if observation is not None:
+            self._write("tracker/observation", observation.t_acquired, observation)
+        if self.scenario.output.video and frame is not None and self.frames % self.scenario.output.video_every == 0:
+            self._overlay(frame, observation, step, truth, est_px, sigma)
+
+    def _overlay(self, frame, observation, step, truth, est_px, sigma) -> None:
+        from needle.scenarios.overlay import OverlayVideo
+        if self._video is None:
+            self._video = OverlayVideo(self.out / VIDEO, frame.image.shape, fps=1.0 / self.scenario.frame_period
+                                       / self.scenario.output.video_every)
+        self._video.add(frame, observation, step, truth, est_px, sigma)
+
+    # ---------------------------------------------------------------- close
+    def close(self, end_reason: str) -> dict:
+        from needle.scenarios.metrics import run_metrics
+        from needle.scenarios.report import write_report
+
+        if self._video is not None:
+            self._video.close()
+        metrics = run_metrics(self, end_reason)
+        (self.out / METRICS).write_text(json.dumps(to_plain(metrics), indent=2, allow_nan=False) + "\n")
+        self._write("run/end", self.series["t"][-1] if self.series.get("t") else 0.0,
+                    {"end_reason": end_reason})
+        self.log.close()
+        write_report(self, metrics, self.out / REPORT)
+        return metrics

@@ -1,0 +1,271 @@
+"""The closed loop: world -> scanner -> tracker -> estimator -> supervisor -> MPC -> ruckig -> drives.
+
+One frame period is `cycles_per_frame` drive cycles (commands out, SYNC, encoder samples in, the
+world steps), then one image: the scanner renders it, the tracker runs on it, the observation
+reaches the estimator after its latency, and the control layer plans the next frame period.
+
+Clocks: `sim` advances a simulation clock by exactly one drive cycle per cycle (deterministic for a
+seed; the tracker's latency is the scenario's modelled value); `realtime` paces every cycle on the
+monotonic wall clock and uses measured latencies, counting every cycle that misses its deadline.
+
+Every input the control layer receives and every decision it makes goes into the run log as it
+happens (the `control/*` topics), so `needle replay` can feed the same inputs to a fresh control
+layer and check that it decides the same. Ground truth (`truth/*`) is logged for metrics only.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from needle.config import validate
+from needle.control.config import ControlConfig
+from needle.control.controller import ControlLoop
+from needle.control.model import ImagingModel
+from needle.control.supervisor import Mode, Trigger
+from needle.control.types import TrackingStatus
+from needle.drivers.can.clock import SimClock, WallClock
+from needle.drivers.sim.world import World
+from needle.drivers.us_source.config import open_source
+from needle.events import Event, Fault, Severity
+from needle.geometry import box_around
+from needle.scenarios.injections import InjectionPlan
+from needle.scenarios.recorder import RunRecorder
+from needle.scenarios.schema import Scenario
+from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
+from needle.scenarios.trackers import build_tracker
+
+SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
+
+
+def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
+    """The control settings of a scenario: the bench's calibration (needle entry and direction,
+    imaging slice), the target point, insertion speed and cycle times, unless the file sets
+    `control_defaults = false`."""
+    config = scenario.control
+    if not scenario.control_defaults:
+        return config
+    data = config.model_dump(mode="python")
+    target = world.entry + scenario.insertion.target_depth * world.direction + np.asarray(scenario.insertion.target_offset)
+    data["needle"]["entry_point"] = tuple(float(v) for v in world.entry)
+    data["needle"]["direction"] = tuple(float(v) for v in world.direction)
+    data["probe"]["slice_thickness"] = 2.0 * scenario.world.beam_half_width
+    data["supervisor"]["target"] = tuple(float(v) for v in target)
+    data["supervisor"]["insertion_speed"] = scenario.insertion.speed
+    data["supervisor"]["probe_contact_z"] = float(scenario.world.probe_start[2])
+    data["supervisor"]["hold_time"] = scenario.insertion.hold if scenario.insertion.retract else None
+    data["mpc"]["dt"] = scenario.frame_period
+    data["trajectory"]["cycle"] = scenario.drive_cycle
+    if scenario.world.case == "in_plane_static":
+        data["mpc"]["weights"]["lateral"] = 0.0      # the paper's static case: the probe stays put laterally
+    return validate(ControlConfig, data, source=f"scenario {scenario.name} [control]")
+
+
+@dataclass
+class RunResult:
+    out: Path
+    metrics: dict
+    end_reason: str
+    events: list[Event] = field(default_factory=list)
+
+
+class ClosedLoopRun:
+    def __init__(self, scenario: Scenario, out: Path, checkpoint: Optional[Path] = None,
+                 progress: Optional[Callable[[dict], None]] = None):
+        if checkpoint is not None:
+            scenario = scenario.model_copy(update={"tracker": scenario.tracker.model_copy(update={"checkpoint": checkpoint})})
+        self.scenario = scenario
+        self.out = Path(out)
+        self.progress = progress
+        self.realtime = scenario.clock.mode == "realtime"
+        self.clock = WallClock() if self.realtime else SimClock()
+        self.injections = InjectionPlan(scenario.injections)
+        world_config = self.injections.apply_to_world(scenario.world)
+        self.world = World(world_config, seed=scenario.seed)
+        self.control_config = control_config_for(scenario, self.world)
+        self.geometry = self.world.geometry
+        self.imaging = ImagingModel.from_config(self.control_config.probe, self.geometry)
+        self.recorder = RunRecorder(self.out, scenario, self.control_config, self.world)
+        self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event)
+        self.loop.set_homed(True)
+        self.stages = self._stages()
+        self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
+        self.tracker = build_tracker(scenario.tracker, self.world, self.imaging, scenario.seed)
+        self.pending: list = []            # observations on their way to the estimator (arrival, obs)
+        self.cycle_index = 0
+        self.t0_wall = time.monotonic()
+
+    # ---------------------------------------------------------------- wiring
+    def _stages(self):
+        drives = self.scenario.drives
+        if drives.transport == "direct":
+            return DirectStages(self.world, self.clock, on_event=self._on_event)
+        config = stage_bus_config(drives.interface, drives.channel, self.scenario.drive_cycle,
+                                  self.control_config.limits)
+        return CanStages(self.world, self.clock, config, drives.mocks, on_event=self._on_event)
+
+    def _on_event(self, event: Event) -> None:
+        self.recorder.event(event)
+        if isinstance(event, Fault) and event.source.startswith(("drivers", "scenarios")):
+            # a driver fault reaches the supervisor as well, which then holds every motion
+            self.loop.supervisor.report_fault(event)
+
+    def now(self) -> float:
+        return self.clock.now() if not self.realtime else time.monotonic() - self.t0_wall
+
+    # ---------------------------------------------------------------- the loop
+    def run(self) -> RunResult:
+        scenario = self.scenario
+        cycles = scenario.clock.cycles_per_frame
+        dt = scenario.drive_cycle
+        end_reason = "duration"
+        try:
+            self.stages.start()
+            self._drive_cycle(commands=(), dt=0.0)            # first encoder samples
+            frame = self.source.read()
+            truth = self.world.ground_truth()
+            self.tracker.init(frame, truth.box)                # the operator marks the tip once
+            self.recorder.journal("init", frame.t_acquired, {"box": truth.box})
+            step = self._plan(frame, observation=None, truth=truth)
+            started = False
+            reached_at: Optional[float] = None
+            stopped_at: Optional[float] = None
+            while True:
+                t = self.clock.now()
+                if not started and t >= scenario.insertion.start_delay:
+                    self._request(Trigger.START, t)
+                    started = True
+                for _ in range(cycles):
+                    commands = self.loop.cycle(self.clock.now() + dt)
+                    self.recorder.journal("cycle", self.clock.now() + dt, {"commands": commands})
+                    self._drive_cycle(commands, dt)
+                    self.injections.each_cycle(self)
+                frame = self.injections.filter_frame(self, self.source.read())
+                truth = self.world.ground_truth()
+                observation = None
+                if frame is not None:
+                    self.loop.add_frame(frame.t_acquired)
+                    self.recorder.journal("frame", frame.t_acquired, {})
+                    observation = self._track(frame)
+                step = self._plan(frame, observation, truth)
+                t = self.clock.now()
+                if self.injections.operator_stop_due(t):
+                    self._on_event(Fault(t, "scenarios.operator", "OPERATOR_STOP", "operator stop requested",
+                                         reaction="quick stop of every axis"))
+                if step.mode is Mode.QUICK_STOP or step.mode is Mode.FAULT:
+                    if stopped_at is None:
+                        stopped_at = t
+                        self.stages.quick_stop(f"supervisor in {step.mode.value}")
+                    if t - stopped_at >= SETTLE_AFTER_STOP:
+                        end_reason = f"stopped ({step.mode.value})"
+                        break
+                if step.mode is Mode.TARGET_REACHED and reached_at is None:
+                    reached_at = t
+                if reached_at is not None and not scenario.insertion.retract and t - reached_at >= scenario.insertion.hold:
+                    end_reason = "target reached"
+                    break
+                if scenario.insertion.retract and started and step.mode is Mode.IDLE and reached_at is not None:
+                    end_reason = "retracted"
+                    break
+                if t >= scenario.clock.duration:
+                    end_reason = "duration"
+                    break
+        except KeyboardInterrupt:
+            end_reason = "interrupted by the operator"
+            self.stages.quick_stop("operator interrupt")
+            raise
+        finally:
+            self.stages.close()
+            self.source.close()
+            metrics = self.recorder.close(end_reason)
+        return RunResult(self.out, metrics, end_reason, self.recorder.events)
+
+    def _request(self, trigger: Trigger, t: float) -> None:
+        self.loop.request(trigger)
+        self.recorder.journal("request", t, {"trigger": trigger.value})
+
+    def _drive_cycle(self, commands, dt: float) -> None:
+        started = time.perf_counter()
+        for command in commands:
+            self.stages.command(command)
+        samples = self.stages.cycle()
+        if dt > 0:
+            self.world.step(dt)
+            self.stages.after_step()
+            if self.realtime:
+                self._wait_for(self.cycle_index * dt)
+            else:
+                self.clock.advance(dt)
+        self.cycle_index += 1
+        for sample in samples.values():
+            self.loop.add_encoder(sample)
+            self.recorder.journal("encoder", sample.t, sample)
+        self.recorder.cycle_time(time.perf_counter() - started, dt)
+        self._deliver(self.clock.now())
+
+    def _wait_for(self, deadline: float) -> None:
+        remaining = deadline - (time.monotonic() - self.t0_wall)
+        if remaining > 0:
+            time.sleep(remaining)
+        else:
+            self.recorder.deadline_miss("drive_cycle", -remaining)
+
+    def _track(self, frame):
+        started = time.perf_counter()
+        observation = self.injections.filter_observation(self, self.tracker.observe(frame), frame)
+        compute = time.perf_counter() - started
+        latency = compute if self.realtime else self.scenario.tracker.latency
+        observation = _with_latency(observation, latency)
+        self.recorder.timing("tracker", compute)
+        self.pending.append(observation)
+        self._deliver(self.clock.now())
+        return observation
+
+    def _deliver(self, now: float) -> None:
+        due = [o for o in self.pending if o.t_arrival <= now + 1e-12]
+        if not due:
+            return
+        self.pending = [o for o in self.pending if o.t_arrival > now + 1e-12]
+        for observation in due:
+            result = self.loop.add_observation(observation, now=observation.t_arrival)
+            self.recorder.journal("observation", observation.t_arrival, observation)
+            self.recorder.observation(observation, result)
+
+    def _plan(self, frame, observation, truth):
+        t = self.clock.now()
+        started = time.perf_counter()
+        step = self.loop.plan(t)
+        compute = time.perf_counter() - started
+        self.recorder.timing("plan", compute)
+        self.recorder.timing("mpc", step.mpc.solve_time)
+        self.recorder.journal("plan", t, {"mode": step.mode.value})
+        self.recorder.frame(t, frame, observation, step, truth, self.world)
+        if self.scenario.tracker.recentre_when_lost and step.estimate is not None \
+                and step.estimate.status is not TrackingStatus.TRACKING and frame is not None:
+            pose = self.world.probe_pose() if frame.probe_pose is None else frame.probe_pose
+            u, v = self.imaging.world_to_pixel(step.estimate.tip_position, pose)
+            if math.isfinite(u) and math.isfinite(v):
+                box = box_around(u, v, *truth.box[2:])
+                self.tracker.recentre(box)
+        if self.progress is not None:
+            self.progress({"t": t, "mode": step.mode.value, "depth_mm": 1e3 * self.world.axes["needle"].position,
+                           "remaining_mm": 1e3 * step.remaining,
+                           "error_mm": 1e3 * float(np.linalg.norm(step.estimate.tip_position - np.asarray(truth.tip_world)))
+                           if step.estimate is not None else float("nan")})
+        if self.recorder.frames % self.scenario.output.flush_every == 0:
+            self.recorder.flush()
+        return step
+
+
+def _with_latency(observation, latency: float):
+    from dataclasses import replace
+    return replace(observation, latency=float(latency))
+
+
+def run_scenario(scenario: Scenario, out: Path, checkpoint: Optional[Path] = None,
+                 progress: Optional[Callable[[dict], None]] = None) -> RunResult:
+    return ClosedLoopRun(scenario, out, checkpoint, progress).run()

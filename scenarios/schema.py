@@ -1,0 +1,119 @@
+"""Scenario files (TOML, validated on load; DESIGN.md §5).
+
+A scenario names the bench (the simulated world), the insertion (speed, target), the tracker, the
+controller settings, the clock, the drives and their transport, the image source and the injections.
+Every table is optional except what differs from the defaults; unknown keys are errors that name the
+file and the key. `[control]` is the control layer's own ControlConfig; the runner fills in what the
+bench defines (needle entry/direction calibration, target point, insertion speed) unless given.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, Optional
+
+from pydantic import Field
+
+from needle.config import StrictModel, load_toml, loads_toml
+from needle.control.config import ControlConfig
+from needle.control.simulated_tracker import SimulatedTrackerConfig
+from needle.drivers.sim.world import WorldConfig
+from needle.drivers.us_source.config import SourceConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parent
+DEFAULT_SCENARIO = SCENARIO_DIR / "default.toml"
+
+
+class InsertionConfig(StrictModel):
+    speed: float = Field(1e-3, ge=0.4e-3, le=5e-3, description="insertion speed, m/s (0.4 to 5 mm/s)")
+    target_depth: float = Field(0.05, gt=0, le=0.3,
+                                description="target point = entry + target_depth * direction (nominal path), m")
+    target_offset: tuple[float, float, float] = Field((0.0, 0.0, 0.0),
+                                                      description="added to the nominal target point, m")
+    start_delay: float = Field(0.5, ge=0, description="s of imaging before START is given")
+    retract: bool = Field(False, description="retract after holding at the target")
+    hold: float = Field(1.0, ge=0, description="s held at the target before the run ends (or retracts)")
+
+
+class TrackerSection(StrictModel):
+    kind: Literal["mambaxctrack", "ncc", "simulated"] = "mambaxctrack"
+    checkpoint: Optional[Path] = Field(None, description="default: the shipped model")
+    latency: float = Field(0.03, ge=0, le=1,
+                           description="sim clock: modelled tracker compute time, s (real time: measured)")
+    threads: Optional[int] = Field(None, ge=1, description="torch threads for the tracker")
+    recentre_when_lost: bool = Field(True, description="re-centre the tracker's search on the estimate when lost")
+    simulated: SimulatedTrackerConfig = Field(default_factory=SimulatedTrackerConfig)
+
+
+class ClockSection(StrictModel):
+    mode: Literal["sim", "realtime"] = "sim"
+    cycles_per_frame: int = Field(3, ge=1, le=20,
+                                  description="drive (CSP/SYNC) cycles per image frame: 3 at 30 frames/s = 90 Hz")
+    duration: float = Field(120.0, gt=0, le=3600, description="the run ends after this much time at the latest, s")
+
+
+class DrivesSection(StrictModel):
+    transport: Literal["direct", "canopen"] = Field(
+        "direct", description="direct: the controller commands the simulated axes in-process; "
+                              "canopen: real CANopen traffic to mock (or real) drives")
+    interface: str = Field("virtual", description="python-can interface (virtual, socketcan, ...)")
+    channel: str = Field("needle-run", description="python-can channel (e.g. can0, vcan0)")
+    mocks: tuple[str, ...] = Field(("needle", "probe_x", "probe_y", "probe_z"),
+                                   description="axes served by mock drives on the same bus")
+
+
+InjectionKind = Literal["tip_invisible", "tracker_failure", "tracker_nan", "tracker_off_image",
+                        "tracker_wrong", "frames_stopped", "frames_frozen", "frames_corrupt",
+                        "heartbeat_loss", "emcy_overcurrent", "following_error", "frozen_encoder",
+                        "can_frame_loss", "mpc_failure", "step_overrun", "clock_backwards", "operator_stop"]
+
+
+class Injection(StrictModel):
+    kind: InjectionKind
+    t: float = Field(ge=0, description="start, s of run time")
+    duration: float = Field(0.0, ge=0, description="s (0 for one-off events)")
+    axis: str = Field("probe_x", description="for drive faults")
+
+
+class ComparisonSection(StrictModel):
+    estimator: Literal["fused", "open_loop", "tracker_only"] = Field(
+        "fused", description="fused: Kalman fusion; open_loop: encoder kinematics only; "
+                             "tracker_only: raw observations, no fusion")
+
+
+class OutputSection(StrictModel):
+    video: bool = True
+    video_every: int = Field(1, ge=1, description="write every k-th frame to the overlay video")
+    flush_every: int = Field(1, ge=1, description="flush the log every k frames")
+
+
+class Scenario(StrictModel):
+    name: str = "scenario"
+    description: str = ""
+    seed: int = 0
+    world: WorldConfig = WorldConfig()
+    insertion: InsertionConfig = InsertionConfig()
+    tracker: TrackerSection = TrackerSection()
+    control: ControlConfig = ControlConfig()
+    control_defaults: bool = Field(True, description="fill control's needle calibration, target and speed "
+                                                     "from the bench and [insertion]")
+    clock: ClockSection = ClockSection()
+    drives: DrivesSection = DrivesSection()
+    source: SourceConfig = SourceConfig()
+    compare: ComparisonSection = ComparisonSection()
+    injections: tuple[Injection, ...] = ()
+    output: OutputSection = OutputSection()
+
+    @property
+    def frame_period(self) -> float:
+        return 1.0 / (self.source.fps or self.world.image.fps)
+
+    @property
+    def drive_cycle(self) -> float:
+        return self.frame_period / self.clock.cycles_per_frame
+
+
+def load_scenario(path: str | Path | None) -> Scenario:
+    """A scenario file, or the embedded default scenario when `path` is None."""
+    if path is None:
+        return loads_toml(DEFAULT_SCENARIO.read_text(), Scenario, source="embedded default scenario")
+    return load_toml(path, Scenario)

@@ -1,0 +1,128 @@
+"""How the runner reaches the stage axes: in-process (`direct`) or over CANopen to mock drives.
+
+Both give the runner the same four calls per drive cycle: `command` each StageCommand, `cycle()`
+(-> EncoderSamples of that cycle), and on a fault `quick_stop(reason)`. The world always steps the
+physical axes; with CANopen the mock drives (canopen LocalNodes on the same python-can bus) command
+them from the RPDOs and answer with TPDOs, so the controller sees real CANopen traffic.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+from needle.drivers.can import BusConfig, StageBus, StageBusConfig
+from needle.drivers.can.config import AxisConfig
+from needle.drivers.mock import MockRig
+from needle.drivers.types import AXES, AxisStatus, EncoderSample
+from needle.events import Event, Fault, Severity
+
+
+class DirectStages:
+    """The simulated axes commanded in-process (the drive's position loop lives in StageAxis)."""
+
+    transport = "direct"
+
+    def __init__(self, world, clock, on_event: Optional[Callable[[Event], None]] = None):
+        self.world = world
+        self.clock = clock
+        self.on_event = on_event
+        self.stopped = False
+
+    def start(self) -> None:
+        pass
+
+    def command(self, command) -> None:
+        if not self.stopped:
+            self.world.axes[command.axis].command(command.position, command.velocity)
+
+    def cycle(self) -> dict[str, EncoderSample]:
+        t = self.clock.now()
+        status = AxisStatus.ENABLED | AxisStatus.HOMED | (AxisStatus.QUICK_STOP if self.stopped else AxisStatus.NONE)
+        return {name: EncoderSample(t, name, axis.position, axis.velocity, status)
+                for name, axis in self.world.axes.items()}
+
+    def quick_stop(self, reason: str) -> None:
+        if not self.stopped:
+            self.stopped = True
+            self.after_step()
+            if self.on_event:
+                self.on_event(Event(self.clock.now(), "scenarios.stages", "QUICK_STOP",
+                                    f"quick stop of every axis ({reason})", Severity.WARNING))
+
+    def after_step(self) -> None:
+        # A quick stop brakes each axis at its acceleration limit and holds it where it comes to rest:
+        # the setpoint follows the braking axis with zero velocity.
+        if self.stopped:
+            for axis in self.world.axes.values():
+                axis.command(axis.position, 0.0)
+
+    def faults(self) -> list[Fault]:
+        return []
+
+    def inject(self, kind: str, axis: str) -> None:
+        raise ValueError(f"injection '{kind}' needs drives.transport = 'canopen' (mock drives)")
+
+    def close(self) -> None:
+        pass
+
+
+def stage_bus_config(interface: str, channel: str, cycle: float, limits) -> StageBusConfig:
+    """The master's configuration for the four axes, soft limits from the control layer's limits."""
+    axes = []
+    for node, name in enumerate(AXES, start=1):
+        limit = getattr(limits, name)
+        axes.append(AxisConfig(name=name, node_id=node, soft_limit_min=limit.position_min,
+                               soft_limit_max=limit.position_max))
+    return StageBusConfig(bus=BusConfig(interface=interface, channel=channel), axes=tuple(axes),
+                          cycle_period=cycle)
+
+
+class CanStages:
+    """CANopen master (StageBus) to mock drives backed by the world's axes, on one python-can bus."""
+
+    transport = "canopen"
+
+    def __init__(self, world, clock, config: StageBusConfig, mocks: tuple[str, ...],
+                 on_event: Optional[Callable[[Event], None]] = None):
+        self.world = world
+        self.clock = clock
+        self.config = config
+        self.bus = StageBus(config, clock, on_event=on_event)
+        mocked = tuple(a for a in config.axes if a.name in mocks)
+        self.rig = MockRig(config.bus, {a.name: world.axes[a.name] for a in mocked}, mocked,
+                           simulated=bool(getattr(clock, "is_simulated", False)), steps_axes=False) if mocked else None
+
+    def start(self) -> None:
+        if self.rig is not None:
+            self.rig.start()
+        self.bus.start()
+        self.bus.enable()
+
+    def command(self, command) -> None:
+        if not self.bus.faulted:
+            self.bus.command(command)
+
+    def cycle(self) -> dict[str, EncoderSample]:
+        return self.bus.cycle()
+
+    def quick_stop(self, reason: str) -> None:
+        self.bus.quick_stop_all(reason)
+
+    def after_step(self) -> None:
+        pass
+
+    def faults(self) -> list[Fault]:
+        return self.bus.faults()
+
+    def inject(self, kind: str, axis: str) -> None:
+        from needle.drivers.mock import MockFault
+
+        if self.rig is None or axis not in self.rig.drives:
+            raise ValueError(f"injection '{kind}': axis '{axis}' is not a mock drive")
+        self.rig.drives[axis].inject(MockFault(kind))
+
+    def close(self) -> None:
+        try:
+            self.bus.close()
+        finally:
+            if self.rig is not None:
+                self.rig.close()

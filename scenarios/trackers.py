@@ -1,0 +1,72 @@
+"""The tracker in the loop: the learned MambaXCTrack, the NCC baseline, or the simulated tracker
+(ground truth + the ways trackers fail) that isolates the controller from perception.
+
+All give `init(frame, box)`, `observe(frame) -> TipObservation` and `recentre(box)`: when the
+estimator has lost the tip, the runner moves the tracker's search region to where the estimate
+predicts the tip (the template and the motion history stay)."""
+from __future__ import annotations
+
+import numpy as np
+
+from needle.control.model import ImagingModel
+from needle.control.simulated_tracker import SimulatedTracker
+from needle.errors import UserError
+from needle.perception.types import TipObservation
+
+
+class ImageTracker:
+    """Adapter for trackers that look at images (MambaXCTrack, NCC)."""
+
+    def __init__(self, tracker, name: str):
+        self.tracker = tracker
+        self.name = name
+
+    def init(self, frame, box) -> None:
+        self.tracker.init(frame, box)
+
+    def observe(self, frame) -> TipObservation:
+        return self.tracker.track(frame)
+
+    def recentre(self, box) -> None:
+        recentre = getattr(self.tracker, "recentre", None)
+        if recentre is not None:
+            recentre(box)
+
+
+class TruthTracker:
+    """control.SimulatedTracker driven by the world's ground truth (never by the estimate)."""
+
+    name = "simulated"
+
+    def __init__(self, config, imaging: ImagingModel, world, seed: int):
+        self.world = world
+        self.tracker = SimulatedTracker(config, imaging, seed=seed)
+
+    def init(self, frame, box) -> None:
+        pass
+
+    def observe(self, frame) -> TipObservation:
+        truth = self.world.ground_truth()
+        result = self.tracker.observe(frame.t_acquired, np.asarray(truth.tip_world), self.world.probe_pose(),
+                                      index=frame.index)
+        return result.observation
+
+    def recentre(self, box) -> None:
+        pass
+
+
+def build_tracker(section, world, imaging: ImagingModel, seed: int):
+    if section.kind == "simulated":
+        return TruthTracker(section.simulated, imaging, world, seed)
+    if section.kind == "ncc":
+        from needle.perception.baselines.ncc import NCCTracker
+        return ImageTracker(NCCTracker(), "ncc")
+    from needle.perception.shipped import default_checkpoint
+    from needle.perception.tracker import Tracker, TrackerConfig
+
+    path = section.checkpoint or default_checkpoint()
+    if not path.is_file():
+        raise UserError(f"tracker checkpoint {path} not found (train one with 'needle train', or set "
+                        "[tracker] checkpoint in the scenario)")
+    config = TrackerConfig(threads=section.threads) if section.threads else None
+    return ImageTracker(Tracker.from_checkpoint(path, config), "mambaxctrack")

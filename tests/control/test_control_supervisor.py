@@ -1,0 +1,181 @@
+"""Supervisor: every arrow of the transition table, taken from the conditions that fire it."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from needle.events import Fault
+
+from needle.control.config import ControlConfig, SupervisorConfig
+from needle.control.supervisor import (MOTION_MODES, TABLE, TRANSITIONS, Mode, StageState, Supervisor,
+                                       Trigger)
+from needle.control.types import StateEstimate, TrackingStatus
+
+CFG = ControlConfig()
+AXES = ("needle", "probe_x", "probe_y", "probe_z")
+
+
+def stages(needle=0.0, probe=None, velocity=None, homed=True):
+    position = {"needle": needle, "probe_x": 0.0, "probe_y": 0.0, "probe_z": 0.0}
+    position.update(probe or {})
+    vel = {a: 0.0 for a in AXES}
+    vel.update(velocity or {})
+    return StageState(position, vel, homed)
+
+
+def estimate(t, tip, sigma=2e-4, status=TrackingStatus.TRACKING):
+    return StateEstimate(t, np.asarray(tip, float), np.zeros(3), np.eye(3) * sigma ** 2, status)
+
+
+def kinematic_tip(s):
+    return np.asarray(CFG.needle.entry_point) + s * np.asarray(CFG.needle.direction)
+
+
+def in_mode(mode, t=0.0, config=CFG):
+    sup = Supervisor(config)
+    sup.mode, sup._entered = mode, t
+    return sup
+
+
+def take(mode, trigger, config=CFG):
+    """Put a supervisor in `mode`, create the conditions of `trigger`, step; return it."""
+    t = 1.0
+    sup = in_mode(mode, t, config)
+    cfg = config.supervisor
+    rest = stages(needle=0.02)
+    tip = estimate(t, kinematic_tip(0.02))
+    if trigger in (Trigger.START, Trigger.RETRACT, Trigger.RESET):
+        sup.request(trigger)
+        sup.step(t, rest, tip)
+    elif trigger is Trigger.HOMED:
+        sup.step(t, stages(homed=True), None)
+    elif trigger is Trigger.APPROACH_DONE:
+        pose = sup.approach_pose()
+        sup.step(t, stages(needle=0.0, probe=pose), estimate(t, kinematic_tip(0.0)))
+    elif trigger is Trigger.TARGET_REACHED:
+        sup.step(t, rest, estimate(t, cfg.target))
+    elif trigger is Trigger.TRACKING_LOST:
+        lost = estimate(t, kinematic_tip(0.02), status=TrackingStatus.LOST)
+        moving = stages(needle=0.02, velocity={"needle": 0.003})
+        sup.step(t, moving, lost)
+        assert sup.mode is mode, "a short loss must not stop the insertion"
+        sup.step(t + cfg.lost_timeout + 0.01, moving, lost)
+    elif trigger is Trigger.NEEDLE_STOPPED:
+        sup.step(t, rest, tip)
+    elif trigger is Trigger.REACQUIRED:
+        sup.step(t, rest, tip)
+    elif trigger is Trigger.SEARCH_TIMEOUT:
+        sup.step(t + cfg.search_timeout + 0.01, rest, estimate(t, kinematic_tip(0.02), status=TrackingStatus.LOST))
+    elif trigger is Trigger.RETRACTED:
+        sup.step(t, stages(needle=0.0), tip)
+    elif trigger is Trigger.FAULT:
+        sup.report_fault(Fault(t, "test", "TEST_FAULT", "injected"))
+        sup.step(t, rest, tip)
+        return sup
+    elif trigger is Trigger.QUICK_STOP_ISSUED:
+        sup.step(t, rest, tip)
+    else:  # pragma: no cover - a new trigger without a test
+        raise AssertionError(f"no test conditions for {trigger}")
+    return sup
+
+
+@pytest.mark.parametrize("source,trigger,target", TRANSITIONS,
+                         ids=[f"{a.value}-{t.value}-{b.value}" for a, t, b in TRANSITIONS])
+def test_each_arrow(source, trigger, target):
+    sup = take(source, trigger)
+    # FAULT is followed at once (next step) by QUICK_STOP; the arrow itself is the first mode change
+    changes = [e for e in sup.events if e.code == "MODE_CHANGE"]
+    assert changes, f"{source.value} --{trigger.value}--> did not fire"
+    assert changes[0].data == {"from": source.value, "to": target.value, "trigger": trigger.value}
+
+
+def test_table_has_one_target_per_arrow_and_every_mode_can_fault():
+    assert len(TABLE) == len(TRANSITIONS)
+    for mode in Mode:
+        if mode not in (Mode.FAULT, Mode.QUICK_STOP):
+            assert TABLE[(mode, Trigger.FAULT)] is Mode.FAULT
+
+
+def test_fault_goes_on_to_quick_stop():
+    sup = take(Mode.INSERT, Trigger.FAULT)
+    assert sup.mode is Mode.FAULT
+    sup.step(1.1, stages(), None)
+    assert sup.mode is Mode.QUICK_STOP
+
+
+@pytest.mark.parametrize("mode", list(Mode))
+def test_triggers_outside_the_table_change_nothing(mode):
+    for trigger in Trigger:
+        if (mode, trigger) not in TABLE:
+            sup = in_mode(mode)
+            assert sup.fire(2.0, trigger) is False
+            assert sup.mode is mode and not sup.events
+
+
+def test_reset_refused_while_moving():
+    sup = in_mode(Mode.QUICK_STOP)
+    sup.request(Trigger.RESET)
+    sup.step(1.0, stages(velocity={"probe_x": 0.01}), None)
+    assert sup.mode is Mode.QUICK_STOP
+
+
+def test_operator_cannot_send_automatic_triggers():
+    with pytest.raises(ValueError, match="operator"):
+        Supervisor(CFG).request(Trigger.TARGET_REACHED)
+
+
+def test_uncertain_estimate_stops_the_needle_at_once():
+    sup = in_mode(Mode.INSERT)
+    wide = estimate(1.0, kinematic_tip(0.02), sigma=CFG.supervisor.max_tip_sigma * 1.5)
+    intent = sup.step(1.0, stages(needle=0.02, velocity={"needle": 0.003}), wide)
+    assert sup.mode is Mode.TRACKING_LOST
+    assert intent.needle_speed_bounds == (0.0, 0.0) and not intent.needle_may_advance
+    assert "needle" not in intent.moving_axes
+
+
+def test_needle_keeps_inserting_through_a_short_loss():
+    sup = in_mode(Mode.INSERT)
+    lost = estimate(1.0, kinematic_tip(0.02), status=TrackingStatus.LOST)
+    intent = sup.step(1.0, stages(needle=0.02, velocity={"needle": 0.003}), lost)
+    assert sup.mode is Mode.INSERT and intent.needle_may_advance
+    assert intent.needle_speed_bounds == (0.0, CFG.supervisor.insertion_speed)
+
+
+def test_insert_aims_at_the_along_path_distance():
+    sup = in_mode(Mode.INSERT)
+    s = 0.02
+    intent = sup.step(1.0, stages(needle=s), estimate(1.0, kinematic_tip(s)))
+    target = np.asarray(CFG.supervisor.target)
+    expected = s + np.asarray(CFG.needle.direction) @ (target - kinematic_tip(s))
+    assert intent.needle_target_depth == pytest.approx(expected)
+
+
+def test_search_sweeps_the_probe_and_holds_the_needle():
+    sup = in_mode(Mode.SEARCH)
+    lost = estimate(1.0, kinematic_tip(0.02), sigma=3e-3, status=TrackingStatus.LOST)
+    offsets = [sup.step(1.0 + k * 0.1, stages(needle=0.02), lost).probe_offsets for k in range(30)]
+    assert sup.mode is Mode.SEARCH
+    elevations = np.concatenate([o[:, 1] for o in offsets])
+    assert elevations.max() > CFG.probe.slice_thickness / 2 and elevations.min() < -CFG.probe.slice_thickness / 2
+    intent = sup.intent(4.0, stages(needle=0.02), lost)
+    assert intent.needle_speed_bounds == (0.0, 0.0) and "needle" not in intent.moving_axes
+
+
+def test_hold_time_retracts_automatically():
+    config = ControlConfig(supervisor=SupervisorConfig(hold_time=2.0))
+    sup = in_mode(Mode.TARGET_REACHED, 1.0, config)
+    sup.step(2.5, stages(needle=0.05), None)
+    assert sup.mode is Mode.TARGET_REACHED
+    sup.step(3.01, stages(needle=0.05), None)
+    assert sup.mode is Mode.RETRACT
+
+
+def test_approach_waits_for_the_tip_to_be_seen():
+    sup = in_mode(Mode.APPROACH)
+    pose = sup.approach_pose()
+    sup.step(1.0, stages(probe=pose), estimate(1.0, kinematic_tip(0.0), status=TrackingStatus.LOST))
+    assert sup.mode is Mode.APPROACH
+
+
+def test_motion_modes_are_the_documented_ones():
+    assert MOTION_MODES == {Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH}

@@ -1,0 +1,88 @@
+"""ruckig setpoints: limits respected, targets clamped, no waypoints, braking."""
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from needle.control.config import ControlConfig
+from needle.control.trajectory import AXES, TrajectoryGenerator
+
+CFG = ControlConfig()
+
+
+def limits(axis):
+    return CFG.limits.axis(axis)
+
+
+def run(gen, cycles, t0=0.0):
+    out = []
+    for k in range(cycles):
+        out.append(gen.update(t0 + (k + 1) * gen.cycle))
+    return out
+
+
+def assert_within_limits(history, previous=None):
+    dt = CFG.trajectory.cycle
+    for a in AXES:
+        lim = limits(a)
+        hi = min(lim.position_max, CFG.limits.insertion_depth_limit) if a == "needle" else lim.position_max
+        p = np.array([c[a].position for c in history])
+        v = np.array([c[a].velocity for c in history])
+        acc = np.array([c[a].acceleration for c in history])
+        assert p.min() >= lim.position_min - 1e-9 and p.max() <= hi + 1e-9, a
+        assert np.abs(v).max() <= lim.max_velocity * (1 + 1e-9), a
+        assert np.abs(acc).max() <= lim.max_acceleration * (1 + 1e-9), a
+        jerk = np.diff(acc) / dt
+        assert np.abs(jerk).max(initial=0) <= lim.max_jerk * (1 + 1e-6), a
+
+
+def test_reaches_a_static_target_and_stays():
+    gen = TrajectoryGenerator(CFG)
+    gen.set_target({"needle": (0.01, 0.0), "probe_x": (0.005, 0.0), "probe_y": (-0.002, 0.0), "probe_z": (0.001, 0.0)})
+    history = run(gen, 1000)
+    assert_within_limits(history)
+    final = history[-1]
+    assert abs(final["needle"].position - 0.01) < 1e-9 and abs(final["probe_y"].position + 0.002) < 1e-9
+    assert all(abs(final[a].velocity) < 1e-12 for a in AXES)
+
+
+def test_targets_outside_the_limits_are_clamped():
+    gen = TrajectoryGenerator(CFG)
+    gen.set_target({"needle": (1.0, 0.05), "probe_x": (-1.0, -1.0), "probe_y": (0.0, 0.0), "probe_z": (0.0, 0.0)})
+    history = run(gen, 6000)
+    assert_within_limits(history)
+    assert abs(history[-1]["needle"].position - CFG.limits.insertion_depth_limit) < 1e-9
+    assert abs(history[-1]["probe_x"].position - limits("probe_x").position_min) < 1e-9
+
+
+def test_never_uses_intermediate_waypoints():
+    gen = TrajectoryGenerator(CFG)
+    gen.set_target({a: (0.001, 0.0) for a in AXES})
+    run(gen, 50)
+    assert list(gen.input.intermediate_positions) == []
+
+
+def test_stop_brakes_to_rest_without_reversing():
+    gen = TrajectoryGenerator(CFG)
+    gen.set_target({a: (limits(a).position_max * 0.5, limits(a).max_velocity) for a in AXES})
+    moving = run(gen, 100)
+    v0 = {a: moving[-1][a].velocity for a in AXES}
+    gen.stop()
+    stopping = run(gen, 400)
+    assert_within_limits(moving + stopping)
+    for a in AXES:
+        v = np.array([c[a].velocity for c in stopping])
+        assert abs(v[-1]) < 1e-12
+        assert np.all(v * np.sign(v0[a]) >= -1e-12)  # never reverses
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(*[st.floats(-0.2, 0.2), st.floats(-0.05, 0.05)] * 4), min_size=1, max_size=6))
+def test_random_references_keep_every_limit(references):
+    """MPC references arrive every 33 ms, anywhere; the setpoints never leave the limits."""
+    gen = TrajectoryGenerator(CFG)
+    history = []
+    for ref in references:
+        gen.set_target({a: (ref[2 * i], ref[2 * i + 1]) for i, a in enumerate(AXES)})
+        history += run(gen, 8)
+    assert_within_limits(history)
