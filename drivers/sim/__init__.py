@@ -1,1 +1,13 @@
-"""Simulated bench: the world (needle, tissue, probe stage) and the ultrasound renderer."""
+"""Simulated bench: the world (needle, tissue, probe stage) and the ultrasound renderer.
+
+  axis.py            one simulated stage axis (drive position loop + mechanics)
+  world.py           the bench physics: needle stage, bending, lag/slip, tissue motion, probe stage,
+                     ground truth (no images, no files)
+  script.py          open-loop insertion programs (the paper's three cases) that command the axes
+  media.py           acoustic presets (phantom, tissue) and their per-sequence spread
+  render.py          B-mode image formation from a world snapshot
+  sequences.py       one sequence: set-up + seeded spread + the frame loop
+  dataset_export.py  GOT-10k export, splits, contact sheet (`needle synth`)
+  bench.py           `needle bench render`
+  demo.py            open-loop simulator demo to a run folder (python -m needle.drivers.sim.demo)
+"""

@@ -1,17 +1,79 @@
-"""needle synth: see issue 2."""
+"""needle synth: export simulated ultrasound needle-insertion datasets in the GOT-10k layout."""
 from __future__ import annotations
 
 import argparse
+import time
 
-from needle.commands.common import add_out, add_seed, not_available
+from needle.commands.common import add_json, add_out, add_seed, emit_json, prepare_out
+from needle.errors import UserError
+
+PRESET_HELP = ("quick: 6 short sequences (both media x 3 cases), seconds; "
+               "paper: {phantom,tissue} x {in_plane_static,in_plane_moving,out_of_plane} x {0,30,60} deg x "
+               "{0.4,1,2} mm/s x 2 repetitions = 108 videos of 120 mm insertions (518k frames at 30 fps), every "
+               "10th frame's image stored with the full-rate trajectory (~52k JPEGs, ~4 GB, ~7 min on 2 cores)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default="quick", help="dataset preset: quick or paper")
+    parser.add_argument("--preset", default="quick", choices=("quick", "paper"), help=PRESET_HELP)
     add_out(parser, required=True)
     add_seed(parser)
-    parser.add_argument("--preview", action="store_true", help="also write preview.png, a contact sheet")
+    parser.add_argument("--preview", action="store_true", help="also write preview.png, a contact sheet of "
+                                                                "sample frames with the ground-truth box")
+    parser.add_argument("--workers", type=int, default=1, metavar="N",
+                        help="parallel export processes (default 1)")
+    parser.add_argument("--repetitions", type=int, default=None, metavar="N",
+                        help="paper preset: repetitions per set-up (default 2)")
+    parser.add_argument("--frame-step", type=int, default=None, metavar="K",
+                        help="store every K-th frame's image (the full-rate trajectory is always kept)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_json(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    return not_available("synth", 2)
+    from needle.drivers.sim.dataset_export import contact_sheet, export_dataset, paper_preset, quick_preset
+
+    if args.workers < 1:
+        raise UserError(f"--workers {args.workers}: must be >= 1")
+    if args.frame_step is not None and args.frame_step < 1:
+        raise UserError(f"--frame-step {args.frame_step}: must be >= 1")
+    if args.repetitions is not None and args.repetitions < 1:
+        raise UserError(f"--repetitions {args.repetitions}: must be >= 1")
+    if args.preset == "paper":
+        preset = paper_preset(args.seed, repetitions=args.repetitions or 2)
+    else:
+        if args.repetitions is not None:
+            raise UserError("--repetitions applies to --preset paper only")
+        preset = quick_preset(args.seed)
+    if args.frame_step is not None:
+        from dataclasses import replace
+        preset = replace(preset, frame_step=args.frame_step)
+    out = prepare_out(args.out)
+    started = time.perf_counter()
+    summary = export_dataset(preset, out, seed=args.seed, workers=args.workers,
+                             show_progress=not (args.no_progress or args.json))
+    summary["seconds"] = round(time.perf_counter() - started, 2)
+    summary["out"] = str(out)
+    if args.preview:
+        summary["preview"] = str(contact_sheet([out / n for n in preview_names(out)], out / "preview.png"))
+    if args.json:
+        emit_json(summary)
+    else:
+        splits = ", ".join(f"{k} {v}" for k, v in summary["splits"].items())
+        print(f"needle synth: {summary['sequences']} sequences, {summary['images']} images "
+              f"({summary['raw_frames']} raw frames, {summary['absent_frames']} tip-absent) in {out} "
+              f"[{splits}] in {summary['seconds']} s" + (f"; preview {summary['preview']}" if args.preview else ""))
+    return 0
+
+
+def preview_names(root) -> list[str]:
+    """One sequence per medium x case (the middle one of each group), for the contact sheet."""
+    from needle.drivers.sim.world import CASES, MEDIA
+
+    names = sorted(line.strip() for line in (root / "list.txt").read_text().splitlines() if line.strip())
+    picks = []
+    for medium in MEDIA:
+        for case in CASES:
+            group = [n for n in names if n.startswith(f"{medium}_{case}_")]
+            if group:
+                picks.append(group[len(group) // 2])
+    return picks or names[:6]

@@ -1,0 +1,188 @@
+"""Export simulated insertions as a GOT-10k dataset (DESIGN.md §5) through the project's one writer.
+
+Per sequence folder: frames, groundtruth.txt, absence.label, meta.json (mm_per_px, fps, categories,
+the simulation parameters), and with frame_step k > 1 the full-rate trajectory side files that the
+writer produces. `truth.csv` adds the full-rate simulator state (tip in W, elevation offset,
+visibility, encoder depth, probe position), which the GOT-10k loader ignores.
+A root gets list.txt and train/val/test.txt: a video-level 7:1:2 split balanced over set-ups.
+"""
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Sequence as Seq
+
+import cv2
+import numpy as np
+
+from needle.drivers.sim.render import Renderer
+from needle.drivers.sim.sequences import SequencePlan, SequenceSetup, frames, plan
+from needle.drivers.sim.world import CASES, MEDIA
+from needle.perception.datasets.got10k import SequenceWriter, load_sequence, write_lists
+
+SPLIT_FRACTIONS = {"train": 0.7, "val": 0.1, "test": 0.2}
+TRUTH_COLUMNS = ("frame", "t", "encoder_depth", "tip_arc_length", "tip_x", "tip_y", "tip_z", "probe_x", "probe_y",
+                 "probe_z", "u", "v", "elevation_offset", "visibility", "absent", "occluded")
+
+
+@dataclass(frozen=True)
+class ExportPreset:
+    name: str
+    setups: tuple[SequenceSetup, ...]
+    frame_step: int = 1
+    image_format: str = "jpg"
+    jpeg_quality: int = 90
+
+
+def quick_preset(seed: int = 0) -> ExportPreset:
+    """Six short sequences (both media x all three cases; angles 0/30/60), seconds to export."""
+    setups = []
+    for index, (medium, case) in enumerate(itertools.product(MEDIA, CASES)):
+        occlusions = ((0.9, 1.4),) if index == 4 else ()
+        setups.append(SequenceSetup(medium=medium, case=case, angle_deg=(0.0, 30.0, 60.0)[index % 3],
+                                    speed=2e-3, stroke=2.6e-3, repetition=0, seed=seed * 1000 + index,
+                                    occlusions=occlusions))
+    return ExportPreset("quick", tuple(setups), frame_step=1)
+
+
+def paper_preset(seed: int = 0, repetitions: int = 2, stroke: float = 0.12, frame_step: int = 10) -> ExportPreset:
+    """The paper's grid: {phantom, tissue} x 3 cases x {0, 30, 60} deg x {0.4, 1, 2} mm/s, `repetitions`
+    each (2 gives 108 videos like the paper), `stroke` insertions (518k raw frames at 30 fps). Every
+    `frame_step`-th frame's image is stored (10: ~52k JPEGs at quality 75, ~4 GB; speckle is
+    high-entropy and costs ~70 kB a frame); the full-rate trajectory is always kept."""
+    setups = []
+    grid = itertools.product(MEDIA, CASES, (0.0, 30.0, 60.0), (0.4e-3, 1e-3, 2e-3), range(repetitions))
+    for index, (medium, case, angle, speed, rep) in enumerate(grid):
+        setups.append(SequenceSetup(medium=medium, case=case, angle_deg=angle, speed=speed, stroke=stroke,
+                                    repetition=rep, seed=seed * 100003 + index))
+    return ExportPreset("paper", tuple(setups), frame_step=frame_step, jpeg_quality=75)
+
+
+PRESETS: dict[str, Callable[[int], ExportPreset]] = {"quick": quick_preset, "paper": paper_preset}
+
+
+def export_sequence(sequence: SequencePlan, folder: Path, frame_step: int = 1, image_format: str = "jpg",
+                    jpeg_quality: int = 90, progress: Callable[[int], None] | None = None,
+                    preset_name: str = "custom") -> dict:
+    """Simulate one sequence and write it; only the stored frames are rendered."""
+    world_config = sequence.world
+    geometry = world_config.image.geometry()
+    renderer = Renderer(geometry, sequence.medium, seed=sequence.render_seed)
+    meta = {"mm_per_px": list(geometry.mm_per_px), "fps": world_config.image.fps, "preset": preset_name,
+            **sequence.setup.categories,
+            "source": "needle synth (simulated)",
+            "simulation": {"world": world_config.model_dump(mode="json"),
+                           "program": sequence.program.model_dump(mode="json"),
+                           "medium": sequence.medium.model_dump(mode="json"),
+                           "world_seed": sequence.world_seed, "render_seed": sequence.render_seed}}
+    rows = []
+    absent_count = 0
+    with SequenceWriter(folder, meta=meta, frame_step=frame_step, image_format=image_format,
+                        jpeg_quality=jpeg_quality) as writer:
+        for world, index in frames(sequence):
+            truth = world.ground_truth()
+            image = renderer.render(world.snapshot()) if index % frame_step == 0 else None
+            writer.add(truth.box, truth.absent, image)
+            absent_count += truth.absent
+            probe = world.probe_pose()
+            rows.append((index, truth.t, truth.encoder_depth, truth.tip_arc_length, *truth.tip_world,
+                         probe.x, probe.y, probe.z, *truth.tip_px, truth.elevation_offset, truth.visibility,
+                         int(truth.absent), int(world.occluded())))
+            if progress is not None:
+                progress(1)
+    with (folder / "truth.csv").open("w", newline="") as handle:
+        out = csv.writer(handle)
+        out.writerow(TRUTH_COLUMNS)
+        out.writerows([r[0], *(f"{v:.9g}" for v in r[1:-2]), r[-2], r[-1]] for r in rows)
+    return {"name": folder.name, "raw_frames": len(rows), "images": math.ceil(len(rows) / frame_step),
+            "absent_frames": absent_count}
+
+
+def _export_job(job) -> dict:
+    sequence, folder, frame_step, image_format, quality, preset_name = job
+    return export_sequence(sequence, folder, frame_step, image_format, quality, preset_name=preset_name)
+
+
+def split_balanced(items: Seq[tuple[str, tuple]], fractions: dict[str, float], seed: int) -> dict[str, list[str]]:
+    """Video-level split: items (name, stratum key) shuffled within strata, then dealt stratum by
+    stratum to the split furthest below its target share, so each stratum and the whole set get the
+    fractions as closely as whole videos allow."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5B1]))
+    strata: dict[tuple, list[str]] = {}
+    for name, key in items:
+        strata.setdefault(key, []).append(name)
+    splits = {split: [] for split in fractions}
+    dealt = 0
+    for key in sorted(strata):
+        names = list(strata[key])
+        rng.shuffle(names)
+        for name in names:
+            dealt += 1
+            deficit = {split: fractions[split] * dealt - len(members) for split, members in splits.items()}
+            splits[max(deficit, key=lambda s: (deficit[s], fractions[s]))].append(name)
+    return splits
+
+
+def export_dataset(preset: ExportPreset, root: Path, seed: int = 0, workers: int = 1,
+                   show_progress: bool = True) -> dict:
+    """Export every sequence of the preset under root (which must exist and be empty)."""
+    from tqdm import tqdm
+
+    plans = [plan(setup) for setup in preset.setups]
+    total = sum(p.frame_count for p in plans)
+    results = []
+    with tqdm(total=total, unit="frame", desc=f"synth {preset.name}", disable=not show_progress,
+              dynamic_ncols=True) as bar:
+        if workers <= 1:
+            for p in plans:
+                results.append(export_sequence(p, root / p.setup.name, preset.frame_step, preset.image_format,
+                                               preset.jpeg_quality, progress=bar.update, preset_name=preset.name))
+        else:
+            jobs = [(p, root / p.setup.name, preset.frame_step, preset.image_format, preset.jpeg_quality,
+                     preset.name) for p in plans]
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for p, result in zip(plans, pool.map(_export_job, jobs)):
+                    results.append(result)
+                    bar.update(p.frame_count)
+    strata = [(p.setup.name, (p.setup.medium, p.setup.case, p.setup.angle_deg, p.setup.speed)) for p in plans]
+    if len({key for _, key in strata}) * 3 > len(strata):
+        # too few videos per set-up to split each one 7:1:2: balance over medium x case instead
+        strata = [(p.setup.name, (p.setup.medium, p.setup.case)) for p in plans]
+    splits = split_balanced(strata, SPLIT_FRACTIONS, seed)
+    write_lists(root, splits)
+    return {"preset": preset.name, "sequences": len(results), "raw_frames": sum(r["raw_frames"] for r in results),
+            "images": sum(r["images"] for r in results),
+            "absent_frames": sum(r["absent_frames"] for r in results),
+            "splits": {k: len(v) for k, v in splits.items()}, "frame_step": preset.frame_step}
+
+
+def contact_sheet(folders: Iterable[Path], out_path: Path, columns: int = 4, per_sequence: int = 2,
+                  scale: float = 0.5) -> Path:
+    """A PNG grid of sample frames with the ground-truth box (green; red when the tip is absent)."""
+    tiles = []
+    for folder in folders:
+        sequence = load_sequence(folder)
+        picks = np.unique(np.linspace(0, len(sequence) - 1, per_sequence).round().astype(int))
+        for index in picks:
+            image = cv2.cvtColor(sequence.load_image(int(index)), cv2.COLOR_GRAY2BGR)
+            x, y, w, h = sequence.boxes[index]
+            colour = (0, 0, 255) if sequence.absent[index] else (0, 255, 0)
+            cv2.rectangle(image, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 2)
+            tile = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            label = f"{sequence.name} #{int(sequence.raw_index[index]) + 1}"
+            cv2.putText(tile, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+    if not tiles:
+        raise ValueError("no frames for the contact sheet")
+    h, w = tiles[0].shape[:2]
+    rows = math.ceil(len(tiles) / columns)
+    sheet = np.zeros((rows * h + (rows - 1) * 4, columns * w + (columns - 1) * 4, 3), np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, columns)
+        sheet[r * (h + 4):r * (h + 4) + h, c * (w + 4):c * (w + 4) + w] = tile
+    cv2.imwrite(str(out_path), sheet)
+    return out_path

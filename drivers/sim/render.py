@@ -1,0 +1,369 @@
+"""B-mode image formation from a world `Scene` (no physics here, no files).
+
+Tissue: a 3-D scatterer field fixed to the tissue. It is stored as `slab_count` independent complex
+speckle slabs spaced `elevation_correlation` apart in elevation (periodic laterally and axially, made
+by filtering complex noise with the point-spread function in the Fourier domain). The echo at the
+probe's elevation is the blend cos(a) Z_k + sin(a) Z_k+1 of the two nearest slabs, so its power is
+a quadratic form of |Z_k|^2, |Z_k+1|^2 and Re(Z_k conj Z_k+1): these, premultiplied with the
+tissue's echogenicity map (layers, fascia, mottle), are precomputed float32 textures. One frame is
+then an elevation blend of two of them (only when the elevation changed), one sub-pixel
+`warpAffine` (lateral/axial probe and tissue motion), per-row gain (attenuation, TGC, near field),
+the needle layer, noise and a log-compression. Moving the probe in x or z translates the speckle;
+moving it in y decorrelates it, as with a real thin imaging plane.
+
+Needle: the shaft points are weighted by the elevation beam profile (a thin imaging plane: ~0
+beyond the half-width) and a specular factor that falls with the shaft's angle to the probe face;
+the tip gets its own echo; reverberation copies at the wall spacing and a comet tail ring down
+below; the needle shadows the tissue below it; an occluder shadows the tip's columns when active.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.fft
+
+from needle.drivers.sim.media import MediumParams, preset
+from needle.drivers.sim.world import Scene, beam_profile
+from needle.drivers.types import Frame
+from needle.geometry import ImageGeometry
+
+_LN10 = math.log(10.0)
+
+
+def _db(value_db: float) -> float:
+    return 10.0 ** (value_db / 10.0)
+
+
+@dataclass(frozen=True)
+class TextureLayout:
+    """Where the tissue texture sits in the tissue frame (texture pixel = image pixel size)."""
+
+    rows: int
+    cols: int
+    x0: float        # tissue x of texture column 0's left edge, m
+    z0: float        # tissue z of texture row 0's top edge, m
+
+
+class Renderer:
+    """Renders 8-bit B-mode images of one medium. Construction precomputes the textures (~0.5 s)."""
+
+    slab_count = 6
+    top_margin = 0.012     # m of coupling gel / air above the tissue surface in the texture
+    bottom_margin = 0.015  # m below the deepest imaged row, for axial probe motion
+    texture_cols = 1152    # lateral period of the tissue texture, px (wider than the image)
+    noise_margin = 256     # extra noise columns to draw per-frame offsets from
+
+    def __init__(self, geometry: ImageGeometry, medium: MediumParams, seed: int = 0):
+        self.geometry = geometry
+        self.medium = medium
+        self.seed = int(seed)
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0xB0DE]))
+        self._row_gain, self._noise_gain = self._row_profiles()
+        g = geometry
+        rows = scipy.fft.next_fast_len(int(math.ceil((self.top_margin + g.depth_m + self.bottom_margin)
+                                                     / g.spacing_z)))
+        cols = scipy.fft.next_fast_len(max(self.texture_cols, g.width_px + 64))
+        self.layout = TextureLayout(rows=rows, cols=cols, x0=-cols * g.spacing_x / 2.0, z0=-self.top_margin)
+        echo = self._echogenicity(rng)
+        slabs = [self._speckle_slab(rng) for _ in range(self.slab_count)]
+        # per slab k: echo-weighted |Z_k|^2 and 2 Re(Z_k conj Z_k+1) (cross term with the next slab)
+        self.slab_power = [echo * (z.real ** 2 + z.imag ** 2) for z in slabs]
+        self.slab_cross = [echo * 2.0 * (slabs[k].real * slabs[(k + 1) % self.slab_count].real
+                                         + slabs[k].imag * slabs[(k + 1) % self.slab_count].imag)
+                           for k in range(self.slab_count)]
+        self._blend_key: tuple[int, float] | None = None
+        self._blended = np.empty((rows, cols), np.float32)
+        # electronic noise: a precomputed field (already scaled by the noise's row gain) read at a
+        # random lateral offset per frame, so that it changes from frame to frame at no cost
+        noise = rng.exponential(1.0, size=(g.height_px, g.width_px + self.noise_margin)).astype(np.float32)
+        self._noise = cv2.GaussianBlur(noise, (0, 0), 0.7) * self._noise_gain
+        self._shaft_arc = np.arange(0.0, 0.4, 0.5e-3)
+        profile = np.convolve(rng.standard_normal(len(self._shaft_arc) + 6), np.ones(4) / 2.0, mode="same")[3:-3]
+        self._shaft_gain = np.power(10.0, 2.5 * profile / 10.0)
+        self._occluder_half_width = float(rng.uniform(0.010, 0.018))  # m
+        self._occluder_depth = float(rng.uniform(0.2, 0.6))            # fraction of the tip depth
+        m = medium
+        self._alpha = 255.0 / m.dynamic_range_db * 10.0 / _LN10          # grey per ln(power)
+        self._beta = m.tissue_grey
+        self._floor = float(math.exp(-self._beta / self._alpha))         # power that maps to grey 0
+
+    @classmethod
+    def for_world(cls, world, seed: int | None = None, medium: MediumParams | None = None) -> "Renderer":
+        """A renderer for a world's image geometry and medium preset (no per-sequence spread)."""
+        return cls(world.geometry, medium or preset(world.config.medium), world.seed if seed is None else seed)
+
+    # -------------------------------------------------------------------------------- precompute
+
+    def _speckle_slab(self, rng: np.random.Generator) -> np.ndarray:
+        """Complex baseband echo of one elevation slab: scatterers convolved with the PSF."""
+        m, (rows, cols) = self.medium, (self.layout.rows, self.layout.cols)
+        # sparse scatterers: a binomial count at random cells with complex Gaussian amplitudes
+        cells = rows * cols
+        count = int(rng.binomial(cells, m.scatterer_density))
+        amplitude = np.zeros(cells, np.complex64)
+        where = rng.integers(0, cells, count)
+        amplitude[where] = (rng.standard_normal(count, np.float32)
+                            + 1j * rng.standard_normal(count, np.float32)) / math.sqrt(m.scatterer_density)
+        if m.clutter_density > 0:
+            strong = rng.integers(0, cells, int(rng.binomial(cells, m.clutter_density)))
+            amplitude[strong] *= math.sqrt(_db(m.clutter_db))
+        amplitude = amplitude.reshape(rows, cols)
+        fy = np.fft.fftfreq(rows).astype(np.float32)[:, None]
+        fx = np.fft.fftfreq(cols).astype(np.float32)[None, :]
+        psf = np.exp(-2.0 * math.pi ** 2 * ((fy * m.speckle_sigma_axial_px) ** 2
+                                            + (fx * m.speckle_sigma_lateral_px) ** 2))
+        field = scipy.fft.ifft2(scipy.fft.fft2(amplitude, workers=2) * psf, workers=2, overwrite_x=True)
+        power = float(np.mean(field.real ** 2 + field.imag ** 2))
+        return field / math.sqrt(max(power, 1e-12))
+
+    def _periodic_curve(self, rng: np.random.Generator, amplitude_px: float, harmonics: int = 5) -> np.ndarray:
+        cols = self.layout.cols
+        x = np.arange(cols) / cols
+        curve = np.zeros(cols)
+        for h in range(1, harmonics + 1):
+            curve += amplitude_px / h * math.sin(rng.uniform(0, 2 * math.pi)) * np.sin(
+                2 * math.pi * h * x + rng.uniform(0, 2 * math.pi))
+        return curve
+
+    def _smooth_field(self, rng: np.random.Generator, sigma_px: float) -> np.ndarray:
+        rows, cols = self.layout.rows, self.layout.cols
+        noise = rng.standard_normal((rows, cols)).astype(np.float32)
+        fy = np.fft.fftfreq(rows)[:, None]
+        fx = scipy.fft.rfftfreq(cols)[None, :]
+        kernel = np.exp(-2 * math.pi ** 2 * sigma_px ** 2 * (fx ** 2 + fy ** 2)).astype(np.float32)
+        field = scipy.fft.irfft2(scipy.fft.rfft2(noise, workers=2) * kernel, s=(rows, cols), workers=2)
+        return (field / max(field.std(), 1e-9)).astype(np.float32)
+
+    def _echogenicity(self, rng: np.random.Generator) -> np.ndarray:
+        """Echogenicity (power factor) map in the tissue frame, periodic laterally."""
+        m, lay, g = self.medium, self.layout, self.geometry
+        rows_idx = np.arange(lay.rows, dtype=np.float32)[:, None]
+        surface_row = -lay.z0 / g.spacing_z
+        level_db = m.heterogeneity_db * self._smooth_field(rng, 25.0)
+        if m.mottle_db > 0:
+            level_db += m.mottle_db * self._smooth_field(rng, 3.0)
+        if m.layer_count:
+            depth_rows = g.depth_m / g.spacing_z
+            boundaries = np.sort(rng.uniform(0.04, 1.0, m.layer_count)) * depth_rows + surface_row
+            previous = np.full(lay.cols, surface_row, dtype=np.float32)
+            for boundary in boundaries:
+                curve = (boundary + self._periodic_curve(rng, 22.0, 6)).astype(np.float32)
+                curve = np.maximum(curve, previous + 4.0)
+                layer = (rows_idx >= previous[None, :]) & (rows_idx < curve[None, :])
+                level_db += np.where(layer, rng.normal(0.0, m.layer_contrast_db), 0.0).astype(np.float32)
+                if m.fascia_db > 0:
+                    strength = np.clip(0.75 + 0.5 * self._periodic_curve(rng, 1.0, 4), 0.1, 1.0)
+                    width = rng.uniform(0.9, 1.8)
+                    line = np.exp(-0.5 * ((rows_idx - curve[None, :]) / width) ** 2) * strength[None, :]
+                    level_db += (m.fascia_db * line).astype(np.float32)
+                previous = curve
+            below = rows_idx >= previous[None, :]
+            level_db += np.where(below, rng.normal(0.0, m.layer_contrast_db), 0.0).astype(np.float32)
+        for _ in range(m.inclusion_count):
+            cx, cy = rng.uniform(0, lay.cols), surface_row + rng.uniform(0.15, 0.9) * g.depth_m / g.spacing_z
+            ax, ay = rng.uniform(8, 30), rng.uniform(6, 20)
+            cols_idx = np.arange(lay.cols, dtype=np.float32)[None, :]
+            dx = (cols_idx - cx + lay.cols / 2) % lay.cols - lay.cols / 2
+            inside = np.exp(-0.5 * ((dx / ax) ** 2 + ((rows_idx - cy) / ay) ** 2) ** 2)
+            level_db += (rng.choice([-1.0, 1.0]) * rng.uniform(3.0, 7.0) * inside).astype(np.float32)
+        echo = np.power(10.0, level_db / 10.0).astype(np.float32)
+        # above the surface: coupling gel (nearly anechoic)
+        gel = np.clip((surface_row - rows_idx) / 2.0 + 0.5, 0.0, 1.0)
+        echo = echo * (1.0 - gel) + 0.003 * gel
+        return echo.astype(np.float32)
+
+    def _row_profiles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-row power gain of the echoes (attenuation, TGC, near field, gain) and of the noise."""
+        m, g = self.medium, self.geometry
+        depth_cm = (np.arange(g.height_px) + 0.5) * g.spacing_z * 100.0
+        tgc_db = m.tgc_compensation * m.attenuation_db_cm * depth_cm
+        echo_db = m.gain_db - m.attenuation_db_cm * depth_cm + tgc_db + m.near_field_db * np.exp(-depth_cm / 0.35)
+        noise_db = m.gain_db + m.noise_db + tgc_db
+        return (np.power(10.0, echo_db / 10.0).astype(np.float32)[:, None],
+                np.power(10.0, noise_db / 10.0).astype(np.float32)[:, None])
+
+    # ------------------------------------------------------------------------------------ render
+
+    def render(self, scene: Scene) -> np.ndarray:
+        """One H x W uint8 B-mode image of the scene."""
+        g, m, lay = self.geometry, self.medium, self.layout
+        rng = np.random.default_rng([self.seed, int(round(scene.t * 1e4)) & 0xFFFFFFFF])
+        ox, oy, oz = scene.tissue_offset
+        probe = scene.probe
+        # tissue-frame position of the image's top-left pixel edge, in texture pixels
+        tx = (probe.x - ox - lay.x0) / g.spacing_x - g.width_px / 2.0
+        ty = (probe.z - oz - lay.z0) / g.spacing_z
+        tissue = self._tissue_at_elevation(probe.y - oy)
+        shift = np.float32([[1.0, 0.0, tx], [0.0, 1.0, ty]])
+        power = cv2.warpAffine(tissue, shift, (g.width_px, g.height_px),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
+
+        needle = _NeedleLayer(self, scene)
+        needle.shadow(power)
+        needle.add_to(power)
+        power *= self._row_gain
+        if scene.occluded:
+            needle.occlude(power)
+        nx = int(rng.integers(0, self.noise_margin))
+        cv2.add(power, self._noise[:, nx:nx + g.width_px], dst=power)
+        np.maximum(power, self._floor, out=power)
+        cv2.log(power, power)
+        return cv2.convertScaleAbs(power, alpha=self._alpha, beta=self._beta)
+
+    def _tissue_at_elevation(self, y: float) -> np.ndarray:
+        """Echo power texture of the tissue plane at elevation y (tissue frame): the two nearest slabs
+        blended as |cos(a) Z_k + sin(a) Z_k+1|^2. Cached: it changes only when the elevation does."""
+        slab = y / self.medium.elevation_correlation
+        k = math.floor(slab)
+        a = (slab - k) * math.pi / 2.0
+        key = (k, round(a, 6))
+        if key != self._blend_key:
+            ca, cb = math.cos(a), math.sin(a)
+            i, j = k % self.slab_count, (k + 1) % self.slab_count
+            cv2.addWeighted(self.slab_power[i], ca * ca, self.slab_power[j], cb * cb, 0.0, dst=self._blended)
+            cv2.scaleAdd(self.slab_cross[i], ca * cb, self._blended, dst=self._blended)
+            self._blend_key = key
+        return self._blended
+
+    def shaft_texture(self, arc: np.ndarray) -> np.ndarray:
+        """Echo strength along the shaft (fixed to the needle): surface finish and coupling vary."""
+        return np.interp(arc, self._shaft_arc, self._shaft_gain)
+
+    def frame(self, scene: Scene, index: int = -1, source_id: str = "sim") -> Frame:
+        return Frame(image=self.render(scene), t_acquired=scene.t, geometry=self.geometry,
+                     probe_pose=scene.probe, source_id=source_id, index=index)
+
+
+class _NeedleLayer:
+    """The needle's echoes in one image, computed in a region of interest around the shaft."""
+
+    pad = 6
+
+    def __init__(self, renderer: Renderer, scene: Scene):
+        self.r, self.scene = renderer, scene
+        g, m = renderer.geometry, renderer.medium
+        self.height, self.width = g.height_px, g.width_px
+        # room for the PSF's tails: a needle echo 40 dB above the speckle still shows 4 sigma out
+        self.pad = int(math.ceil(4.5 * max(m.speckle_sigma_lateral_px, m.speckle_sigma_axial_px))) + 3
+        probe = scene.probe.position
+        pts = np.asarray(scene.shaft) - probe
+        u = pts[:, 0] / g.spacing_x + g.width_px / 2.0
+        v = pts[:, 2] / g.spacing_z
+        tip = np.asarray(scene.tip) - probe
+        self.tip_uv = (tip[0] / g.spacing_x + g.width_px / 2.0, tip[2] / g.spacing_z)
+        in_beam = beam_profile(pts[:, 1], scene.beam_half_width)
+        tangent = np.gradient(pts, axis=0) if len(pts) > 1 else np.array([scene.direction])
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+        incline = np.degrees(np.arcsin(np.clip(np.abs(tangent[:, 2]), 0.0, 1.0)))
+        specular = m.specular_floor + (1.0 - m.specular_floor) * np.exp(-(incline / m.specular_width_deg) ** 2)
+        weight = _db(m.shaft_db) * specular * in_beam * renderer.shaft_texture(self._arc(pts))
+        weight[pts[:, 2] < 0] = 0.0  # above the tissue surface nothing echoes
+        self.tip_level = _db(m.tip_db) * float(beam_profile(tip[1], scene.beam_half_width))
+        keep = (weight > 1e-3) & (u > -self.pad) & (u < self.width + self.pad) & (v > -self.pad) & (v < self.height + self.pad)
+        self.u, self.v, self.weight, self.in_beam = u[keep], v[keep], weight[keep], in_beam[keep]
+        tip_visible = self.tip_level > 1e-3 and -self.pad < self.tip_uv[0] < self.width + self.pad \
+            and -self.pad < self.tip_uv[1] < self.height + self.pad
+        self.tip_visible = tip_visible
+        self.empty = len(self.u) == 0 and not tip_visible
+        # an out-of-plane needle meets the thin beam over a short stretch only
+        self.cross_section = abs(float(np.asarray(scene.direction)[1])) > 0.5
+        od_px = scene.needle_od / g.spacing_z
+        self.wall_px = max(2, int(round(od_px)))
+        if not self.empty:
+            us = np.append(self.u, self.tip_uv[0]) if tip_visible else self.u
+            vs = np.append(self.v, self.tip_uv[1]) if tip_visible else self.v
+            ring = self.wall_px * m.reverb_count + 30  # room for reverberations and comet tail
+            self.c0 = int(max(0, math.floor(us.min()) - self.pad))
+            self.c1 = int(min(self.width, math.ceil(us.max()) + self.pad + 1))
+            self.r0 = int(max(0, math.floor(vs.min()) - self.pad))
+            self.r1 = int(min(self.height, math.ceil(vs.max()) + self.pad + ring))
+            if self.c1 <= self.c0 or self.r1 <= self.r0:
+                self.empty = True
+
+    @staticmethod
+    def _arc(points: np.ndarray) -> np.ndarray:
+        steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(steps)])
+
+    def _layer(self) -> np.ndarray:
+        m = self.r.medium
+        h, w = self.r1 - self.r0, self.c1 - self.c0
+        splat = np.zeros((h, w), np.float32)
+        cols = np.clip(np.floor(self.u).astype(int) - self.c0, 0, w - 1)
+        rows = np.clip(np.floor(self.v).astype(int) - self.r0, 0, h - 1)
+        np.maximum.at(splat, (rows, cols), self.weight.astype(np.float32))
+        # the comet tail rings down below the tip (and below a cross-sectioned shaft, which is
+        # where an out-of-plane needle meets the beam); the in-plane shaft shows discrete
+        # reverberations at the wall spacing instead
+        comet = np.zeros_like(splat)
+        if self.tip_visible:
+            centre = (int(round(self.tip_uv[0] - 0.5)) - self.c0, int(round(self.tip_uv[1] - 0.5)) - self.r0)
+            cv2.ellipse(comet, centre, (2, 1), 0.0, 0.0, 360.0, float(self.tip_level), thickness=-1)
+        if self.cross_section:
+            comet += splat
+        splat = np.maximum(splat, comet)
+        level = _db(m.comet_db)
+        for shift in range(1, min(h, 20)):
+            level *= m.comet_decay
+            splat[shift:] += level * comet[:-shift]
+        source = splat.copy()
+        for copy in range(1, m.reverb_count + 1):
+            shift = copy * self.wall_px
+            if shift >= h:
+                break
+            splat[shift:] += (m.reverb_decay ** copy) * source[:-shift]
+        # a specular echo is as short as the transmitted pulse: sharper axially than the speckle grain
+        sigma_x, sigma_y = m.speckle_sigma_lateral_px, 0.6 * m.speckle_sigma_axial_px
+        return cv2.GaussianBlur(splat, (0, 0), sigmaX=sigma_x, sigmaY=sigma_y) \
+            * float(2.0 * math.pi * sigma_x * sigma_y) ** 0.5
+
+    def add_to(self, power: np.ndarray) -> None:
+        """Add the needle's echoes; they carry the local speckle's graininess (interference with
+        the surrounding scatterers), so the shaft looks broken up rather than drawn."""
+        if self.empty:
+            return
+        region = power[self.r0:self.r1, self.c0:self.c1]
+        grain = np.sqrt(np.clip(region, 0.05, 6.0)) * 0.6 + 0.4
+        region += self._layer() * grain
+
+    def shadow(self, power: np.ndarray) -> None:
+        """The needle blocks part of the beam: tissue below it (same column) is darker."""
+        strength = self.r.medium.shadow_strength
+        if self.empty or strength <= 0 or len(self.u) == 0:
+            return
+        ncols = self.c1 - self.c0
+        cols = np.clip(np.floor(self.u).astype(int) - self.c0, 0, ncols - 1)
+        start = np.full(ncols, self.height, dtype=np.float64)
+        block = np.zeros(ncols)
+        np.minimum.at(start, cols, self.v + self.wall_px)
+        np.maximum.at(block, cols, strength * self.in_beam)
+        block = np.convolve(block, [0.25, 0.5, 0.25], mode="same")
+        if not block.any():
+            return
+        rows = np.arange(self.r0, self.height, dtype=np.float32)[:, None]
+        ramp = np.clip((rows - start[None, :].astype(np.float32)) / 3.0, 0.0, 1.0)
+        power[self.r0:, self.c0:self.c1] *= 1.0 - ramp * block[None, :].astype(np.float32)
+
+    def occlude(self, power: np.ndarray) -> None:
+        """A superficial occluder (air pocket / calcification) above the tip: a bright curved upper
+        edge and a shadow below it that hides the tip, with soft edges (diffraction)."""
+        g = self.r.geometry
+        u_tip, v_tip = self.tip_uv
+        half = self.r._occluder_half_width / g.spacing_x
+        c0, c1 = int(max(0, u_tip - half)), int(min(self.width, u_tip + half + 1))
+        if c1 <= c0:
+            return
+        cols = np.arange(c0, c1, dtype=np.float32)
+        x = (cols - u_tip) / half                                  # -1..1 across the occluder
+        top = v_tip * self.r._occluder_depth + 0.35 * half * (x * x)  # convex upper surface
+        rows = np.arange(self.height, dtype=np.float32)[:, None]
+        edge_in = np.clip((1.0 - np.abs(x)) / 0.6, 0.0, 1.0)
+        taper = edge_in * edge_in * (3.0 - 2.0 * edge_in)          # smooth penumbra
+        below = np.clip((rows - top[None, :]) / 3.0, 0.0, 1.0)
+        blocked = 1.0 - 10.0 ** (-0.1 * self.r.medium.occluder_db)
+        power[:, c0:c1] *= 1.0 - blocked * (taper[None, :] * below)
+        edge = np.exp(-0.5 * ((rows - top[None, :]) / 1.2) ** 2) * (taper ** 2)[None, :]
+        power[:, c0:c1] += (_db(16.0) * edge) * self.r._row_gain
