@@ -44,11 +44,18 @@ class PlanStep:
 
 class ControlLoop:
     def __init__(self, config: ControlConfig, geometry: ImageGeometry | None = None,
-                 mpc: Optional[NeedleProbeMPC] = None, on_event: Optional[Callable[[Event], None]] = None):
+                 mpc: Optional[NeedleProbeMPC] = None, on_event: Optional[Callable[[Event], None]] = None,
+                 estimator: str = "fused"):
+        """`estimator`: "fused" (the Kalman TipEstimator) or a comparison baseline, "open_loop"
+        (encoder kinematics only) or "tracker_only" (raw observations), see baseline_estimators."""
         self.config = config
         self.events: list[Event] = []
         self.on_event = on_event
-        self.estimator = TipEstimator(config, geometry, self._emit)
+        if estimator == "fused":
+            self.estimator = TipEstimator(config, geometry, self._emit)
+        else:
+            from needle.control.baseline_estimators import ESTIMATORS
+            self.estimator = ESTIMATORS[estimator](config, geometry, self._emit)
         self.supervisor = Supervisor(config, self._emit)
         self.mpc = mpc if mpc is not None else NeedleProbeMPC(config, self._emit)
         self.trajectory = TrajectoryGenerator(config, self._emit)

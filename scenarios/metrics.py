@@ -10,7 +10,8 @@ from needle.drivers.types import AXES
 from needle.events import Fault
 
 MM = 1e3
-RESTING_MODES = ("IDLE", "HOMING")
+# In-beam and centring are judged once the insertion runs (before, the probe is still moving over the tip).
+INSERTION_MODES = ("INSERT", "TARGET_REACHED", "TRACKING_LOST", "SEARCH", "RETRACT")
 
 
 def _stats(values) -> dict:
@@ -111,7 +112,7 @@ def run_metrics(recorder, end_reason: str) -> dict:
     modes = s["mode"]
     status = s["status"]
     absent = np.asarray(s["absent"], dtype=bool)
-    active = np.array([m not in RESTING_MODES for m in modes])
+    active = np.array([m in INSERTION_MODES for m in modes])
     target = np.asarray(control.supervisor.target)
     direction = np.asarray(control.needle.direction)
     direction = direction / np.linalg.norm(direction)

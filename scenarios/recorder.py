@@ -49,8 +49,9 @@ class RunRecorder:
         self.log.write(topic, t, payload)
 
     def journal(self, kind: str, t: float, payload) -> None:
-        """Inputs and decisions of the control layer, in call order (what `needle replay` re-feeds)."""
-        self._write(f"control/{kind}", t, payload)
+        """Inputs and decisions of the control layer, in call order (what `needle replay` re-feeds).
+        `at` keeps the exact call time (the log's own timestamps are whole nanoseconds)."""
+        self._write(f"control/{kind}", t, {"at": t, "value": payload})
         if kind == "cycle":
             self._cycle(t, payload["commands"])
 
@@ -108,7 +109,7 @@ class RunRecorder:
                                        "elevation": truth.elevation_offset, "visibility": truth.visibility,
                                        "absent": truth.absent, "probe": [pose.x, pose.y, pose.z],
                                        "depth": truth.encoder_depth})
-        self._write("control/estimate", t, {"mode": step.mode.value, "estimate": estimate,
+        self._write("loop/estimate", t, {"mode": step.mode.value, "estimate": estimate,
                                             "remaining": step.remaining, "lateral_miss": step.lateral_miss,
                                             "mpc": {"success": step.mpc.success, "status": step.mpc.status,
                                                     "solve_time": step.mpc.solve_time}})

@@ -67,8 +67,8 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
     twin.plot(t, [status_level.get(x, 0) for x in s["status"]], color="C3", lw=0.8, alpha=0.7)
     twin.set_yticks(list(status_level.values()), list(status_level), fontsize=8)
     twin.set_ylim(0, 3)
-    _shade(a_mode, t, absent, label="tip invisible (truth)")
-    a_mode.legend(fontsize=8, loc="upper left")
+    if _shade(a_mode, t, absent, label="tip invisible (truth)"):
+        a_mode.legend(fontsize=8, loc="upper left")
 
     if c.get("t"):
         tc = np.asarray(c["t"])
@@ -100,8 +100,11 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
     plt.close(figure)
 
 
-def _shade(ax, t, absent, label=None) -> None:
+def _shade(ax, t, absent, label=None) -> bool:
+    """Grey spans where the tip is invisible; True if there were any."""
     from needle.scenarios.metrics import _runs
-    for i, (start, end) in enumerate(_runs(absent)):
+    runs = _runs(absent)
+    for i, (start, end) in enumerate(runs):
         ax.axvspan(t[start], t[min(end, len(t) - 1)], color="grey", alpha=0.15, lw=0,
                    label=label if i == 0 else None)
+    return bool(runs)

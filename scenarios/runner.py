@@ -51,7 +51,8 @@ def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
         return config
     data = config.model_dump(mode="python")
     target = world.entry + scenario.insertion.target_depth * world.direction + np.asarray(scenario.insertion.target_offset)
-    data["needle"]["entry_point"] = tuple(float(v) for v in world.entry)
+    calibrated_entry = world.entry + np.asarray(scenario.insertion.calibration_error)
+    data["needle"]["entry_point"] = tuple(float(v) for v in calibrated_entry)
     data["needle"]["direction"] = tuple(float(v) for v in world.direction)
     data["probe"]["slice_thickness"] = 2.0 * scenario.world.beam_half_width
     data["supervisor"]["target"] = tuple(float(v) for v in target)
@@ -90,7 +91,8 @@ class ClosedLoopRun:
         self.geometry = self.world.geometry
         self.imaging = ImagingModel.from_config(self.control_config.probe, self.geometry)
         self.recorder = RunRecorder(self.out, scenario, self.control_config, self.world)
-        self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event)
+        self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event,
+                                estimator=scenario.compare.estimator)
         self.loop.set_homed(True)
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
@@ -112,6 +114,7 @@ class ClosedLoopRun:
         self.recorder.event(event)
         if isinstance(event, Fault) and event.source.startswith(("drivers", "scenarios")):
             # a driver fault reaches the supervisor as well, which then holds every motion
+            self.recorder.journal("fault", event.t, event)
             self.loop.supervisor.report_fault(event)
 
     def now(self) -> float:

@@ -29,6 +29,9 @@ class InsertionConfig(StrictModel):
                                 description="target point = entry + target_depth * direction (nominal path), m")
     target_offset: tuple[float, float, float] = Field((0.0, 0.0, 0.0),
                                                       description="added to the nominal target point, m")
+    calibration_error: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="error of the needle-base registration the controller is given (its entry "
+                                     "point minus the true one), m: what kinematics alone cannot see")
     start_delay: float = Field(0.5, ge=0, description="s of imaging before START is given")
     retract: bool = Field(False, description="retract after holding at the target")
     hold: float = Field(1.0, ge=0, description="s held at the target before the run ends (or retracts)")

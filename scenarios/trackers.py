@@ -6,6 +6,8 @@ estimator has lost the tip, the runner moves the tracker's search region to wher
 predicts the tip (the template and the motion history stay)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from needle.control.model import ImagingModel
@@ -49,6 +51,9 @@ class TruthTracker:
         truth = self.world.ground_truth()
         result = self.tracker.observe(frame.t_acquired, np.asarray(truth.tip_world), self.world.probe_pose(),
                                       index=frame.index)
+        if truth.absent and result.kind == "seen":
+            # shadowed or occluded: the image shows no tip, so the tracker finds none
+            return replace(result.observation, confidence=self.tracker.config.miss_confidence)
         return result.observation
 
     def recentre(self, box) -> None:

@@ -68,6 +68,9 @@ class WorldConfig(StrictModel):
                                   description="roll of the bending plane: 0 bends within the needle's vertical "
                                               "plane, 90 bends sideways (horizontal)")
     lag_time: float = Field(0.4, ge=0, le=10, description="tissue compression time constant, s")
+    axial_loss: float = Field(0.0, ge=0, le=0.3,
+                              description="fraction of the stage travel (beyond the initial depth) the tip does not "
+                                          "make: tissue compression and shaft friction that persist at rest")
     slip_step: float = Field(0.3e-3, ge=0, le=0.01, description="mean stick-slip jump of the tip, m (0: smooth)")
     tissue_motion_amplitude: tuple[float, float, float] = Field((0.0, 0.0, 0.0),
                                                                description="tissue motion amplitude x,y,z, m")
@@ -219,6 +222,8 @@ class World:
     def _step_needle(self, h: float) -> None:
         c = self.config
         s = self.axes["needle"].position
+        if c.axial_loss > 0:
+            s = c.initial_depth + (1.0 - c.axial_loss) * (s - c.initial_depth)
         if c.lag_time > 0:
             self._smooth_depth += (s - self._smooth_depth) * (1.0 - math.exp(-h / c.lag_time))
         else:

@@ -44,6 +44,11 @@ class NCCTracker:
         tw, th = self._template_shape()
         self._template = self._patch(frame.image, self._centre, tw, th)
 
+    def recentre(self, box) -> None:
+        """Search around `box` from the next frame on (the template stays)."""
+        x, y, w, h = (float(v) for v in box)
+        self._centre = np.array([x + w / 2, y + h / 2])
+
     def track(self, frame) -> TipObservation:
         if self._template is None:
             raise RuntimeError("NCCTracker.track called before init")

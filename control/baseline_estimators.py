@@ -1,0 +1,106 @@
+"""The two estimators the fused one is compared against (issue 5: the value of closing the loop).
+
+- OpenLoopEstimator: encoder kinematics only. The tip is taken to be where `entry + s * direction`
+  puts it; images are ignored, so bending and axial lag go uncorrected. It always reports
+  TRACKING with the encoder's own small uncertainty, as such a system would believe itself.
+- TrackerOnlyEstimator: raw tracker observations, no fusion. The tip is the last observation with
+  enough confidence, placed in W with the probe pose at its acquisition time; no gate, no motion
+  model, no encoder prediction. It reports LOST after `lost_after_misses` low-confidence frames.
+Both offer what ControlLoop uses of TipEstimator: add_encoder, add_observation, estimate, status.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Optional
+
+import numpy as np
+
+from needle.control.config import ControlConfig
+from needle.control.encoder_history import EncoderHistory
+from needle.control.estimator import ObservationResult, Outcome
+from needle.control.model import ImagingModel, NeedleModel
+from needle.control.types import StateEstimate, TrackingStatus
+from needle.errors import DataError
+from needle.events import Event
+from needle.geometry import ImageGeometry
+
+AXES = ("needle", "probe_x", "probe_y", "probe_z")
+
+
+class _EncoderBased:
+    def __init__(self, config: ControlConfig, geometry: ImageGeometry | None = None,
+                 on_event: Optional[Callable[[Event], None]] = None):
+        self.config = config
+        self.cfg = config.estimator
+        self.needle = NeedleModel.from_config(config.needle)
+        self.imaging = ImagingModel.from_config(config.probe, geometry)
+        self.encoders = EncoderHistory(self.cfg.encoder_history)
+        self.on_event = on_event
+
+    def add_encoder(self, sample) -> None:
+        self.encoders.add(sample)
+
+    def _ready(self) -> None:
+        if not all(self.encoders.has(a) for a in AXES):
+            raise DataError("estimator: no sample yet from every stage encoder (needle, probe_x, probe_y, probe_z)")
+
+    def _kinematic(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        depth, rate = self.encoders.at("needle", t)
+        return self.needle.kinematic_tip(depth), self.needle.kinematic_velocity(rate)
+
+    def _pose(self, t: float):
+        return self.imaging.probe_pose(*(self.encoders.at(a, t)[0] for a in AXES[1:]))
+
+
+class OpenLoopEstimator(_EncoderBased):
+    def add_observation(self, obs, now: float | None = None) -> ObservationResult:
+        return ObservationResult(Outcome.MISS)   # images are not used
+
+    def estimate(self, t: float) -> StateEstimate:
+        self._ready()
+        tip, velocity = self._kinematic(t)
+        sigma = self.cfg.encoder_position_sigma
+        return StateEstimate(t, tip, velocity, np.eye(3) * sigma ** 2, TrackingStatus.TRACKING)
+
+    def status(self, t: float) -> TrackingStatus:
+        return TrackingStatus.TRACKING
+
+
+class TrackerOnlyEstimator(_EncoderBased):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._tip: np.ndarray | None = None
+        self._velocity = np.zeros(3)
+        self._t_seen = -math.inf
+        self._misses = 0
+
+    def add_observation(self, obs, now: float | None = None) -> ObservationResult:
+        self._ready()
+        u, v = obs.tip
+        if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(obs.confidence)) \
+                or obs.confidence < self.cfg.min_confidence:
+            self._misses += 1
+            return ObservationResult(Outcome.MISS)
+        tip = self.imaging.pixel_to_world(u, v, self._pose(obs.t_acquired))
+        if self._tip is not None and obs.t_acquired > self._t_seen:
+            self._velocity = (tip - self._tip) / (obs.t_acquired - self._t_seen)
+        self._tip, self._t_seen, self._misses = tip, obs.t_acquired, 0
+        return ObservationResult(Outcome.ACCEPTED)
+
+    def estimate(self, t: float) -> StateEstimate:
+        self._ready()
+        if self._tip is None:   # nothing seen yet: the kinematic guess, flagged as not tracking
+            tip, velocity = self._kinematic(t)
+            return StateEstimate(t, tip, velocity, np.eye(3) * (3e-3) ** 2, TrackingStatus.LOST)
+        pixel = self.cfg.pixel_sigma * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)
+        slice_sigma = self.imaging.slice_thickness / math.sqrt(12.0)
+        covariance = np.diag([pixel ** 2, slice_sigma ** 2, pixel ** 2])
+        return StateEstimate(t, self._tip.copy(), self._velocity.copy(), covariance, self.status(t))
+
+    def status(self, t: float) -> TrackingStatus:
+        if self._tip is None or self._misses >= self.cfg.lost_after_misses:
+            return TrackingStatus.LOST
+        return TrackingStatus.TRACKING
+
+
+ESTIMATORS = {"open_loop": OpenLoopEstimator, "tracker_only": TrackerOnlyEstimator}

@@ -1,0 +1,126 @@
+"""The closed loop end to end on short scenarios: run folder, metrics, replay, transports, injections."""
+import json
+
+import pytest
+
+from needle.cli import main
+from needle.errors import ConfigError
+from needle.scenarios.replay import replay
+from needle.scenarios.runlog import read_run_log
+from needle.scenarios.schema import load_scenario
+
+SHORT = """
+name = "short"
+seed = 3
+[world]
+medium = "phantom"
+case = "in_plane_moving"
+insertion_angle_deg = 30.0
+curvature = 0.5
+axial_loss = 0.03
+[insertion]
+speed = 0.002
+target_depth = 0.03
+start_delay = 0.3
+hold = 0.5
+[tracker]
+kind = "{tracker}"
+[clock]
+duration = 25.0
+[drives]
+transport = "{transport}"
+channel = "{channel}"
+{extra}
+"""
+
+
+def scenario_file(tmp_path, tracker="simulated", transport="direct", extra=""):
+    path = tmp_path / f"short_{tracker}_{transport}.toml"
+    path.write_text(SHORT.format(tracker=tracker, transport=transport, channel=f"test-{tmp_path.name}", extra=extra))
+    return path
+
+
+def run(tmp_path, path, name="run", *flags):
+    out = tmp_path / name
+    assert main(["run", str(path), "--out", str(out), "--json", *flags]) == 0
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_short_run_writes_a_complete_folder_and_replays(tmp_path):
+    out, metrics = run(tmp_path, scenario_file(tmp_path))
+    for name in ("log.mcap", "metrics.json", "report.png", "overlay.mp4", "scenario.json"):
+        assert (out / name).stat().st_size > 0, name
+    assert metrics["end_reason"] == "target reached"
+    assert metrics["limit_violations"] == 0
+    assert abs(metrics["targeting"]["along_path_mm"]) < 1.0
+    assert metrics["tip_in_beam_fraction"] > 0.9
+    assert metrics["estimate_error_mm"]["rms"] < 1.0
+    modes = [m["mode"] for m in metrics["mode_timeline"]]
+    assert modes[:4] == ["IDLE", "HOMING", "APPROACH", "INSERT"] and modes[-1] == "TARGET_REACHED"
+    for axis in ("needle", "probe_x", "probe_y", "probe_z"):
+        report = metrics["axes"][axis]
+        assert report["max_command_velocity_mm_s"] <= report["velocity_limit_mm_s"] * 1.001
+        assert report["max_command_acceleration_mm_s2"] <= report["acceleration_limit_mm_s2"] * 1.001
+    topics = {record.topic for record in read_run_log(out / "log.mcap")}
+    assert {"control/encoder", "control/plan", "control/cycle", "control/observation", "truth/frame", "events"} <= topics
+    result = replay(out)
+    assert result.reproduced and result.plans == metrics["frames"] and not result.truncated
+
+
+def test_replay_detects_changed_decisions(tmp_path):
+    out, _ = run(tmp_path, scenario_file(tmp_path), "run", "--duration", "4")
+    scenario = json.loads((out / "scenario.json").read_text())
+    scenario["control"]["limits"]["probe_x"]["max_velocity"] *= 0.5    # a different controller
+    (out / "scenario.json").write_text(json.dumps(scenario))
+    assert not replay(out).reproduced
+
+
+def test_fused_beats_open_loop_under_axial_loss(tmp_path):
+    _, fused = run(tmp_path, scenario_file(tmp_path, extra="[compare]\nestimator = \"fused\""), "fused", "--no-video")
+    _, open_loop = run(tmp_path, scenario_file(tmp_path, extra="[compare]\nestimator = \"open_loop\""), "open",
+                       "--no-video")
+    # 3 % of 10 mm of travel lost in the tissue: kinematics alone stops short by ~0.3 mm
+    assert abs(fused["targeting"]["along_path_mm"]) < abs(open_loop["targeting"]["along_path_mm"])
+    assert open_loop["targeting"]["along_path_mm"] < -0.2
+
+
+def test_tip_invisible_is_detected_and_reacquired(tmp_path):
+    extra = "[[injections]]\nkind = \"tip_invisible\"\nt = 5.0\nduration = 1.0\n"
+    _, metrics = run(tmp_path, scenario_file(tmp_path, extra=extra), "occluded", "--no-video")
+    losses = [loss for loss in metrics["tracking_losses"] if abs(loss["t_start"] - 5.0) < 0.05]
+    assert losses and losses[0]["detection_delay_s"] is not None and losses[0]["detection_delay_s"] < 0.6
+    assert losses[0]["time_to_reacquire_s"] is not None and losses[0]["time_to_reacquire_s"] < 1.5
+    assert metrics["limit_violations"] == 0 and metrics["end_reason"] == "target reached"
+
+
+def test_ncc_tracker_closes_the_loop_on_images(tmp_path):
+    _, metrics = run(tmp_path, scenario_file(tmp_path, tracker="ncc"), "ncc", "--no-video")
+    assert metrics["tracker"] == "ncc" and metrics["limit_violations"] == 0
+    assert metrics["frames"] > 100
+
+
+def test_canopen_transport_runs_real_traffic(tmp_path):
+    out, metrics = run(tmp_path, scenario_file(tmp_path, transport="canopen"), "can", "--no-video", "--duration", "6")
+    assert metrics["transport"] == "canopen" and metrics["limit_violations"] == 0
+    assert "INSERT" in [m["mode"] for m in metrics["mode_timeline"]]
+    assert replay(out).reproduced
+
+
+def test_bad_scenario_names_file_and_key(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[insertion]\nspeed = 0.02\n[tracker]\nkind = \"magic\"\n")
+    with pytest.raises(ConfigError) as error:
+        load_scenario(path)
+    text = str(error.value)
+    assert str(path) in text and "insertion.speed" in text and "tracker.kind" in text and "ncc" in text
+    path.write_text("[worlds]\nmedium = \"tissue\"\n")
+    with pytest.raises(ConfigError, match="unknown key 'worlds'"):
+        load_scenario(path)
+
+
+def test_embedded_default_scenario_is_the_documented_one():
+    scenario = load_scenario(None)
+    assert (scenario.world.medium, scenario.world.case, scenario.world.insertion_angle_deg) == ("tissue", "in_plane_moving", 30.0)
+    assert scenario.insertion.speed == pytest.approx(0.001) and scenario.world.curvature > 0
+    invisible = [i for i in scenario.injections if i.kind == "tip_invisible"]
+    assert len(invisible) == 1 and invisible[0].duration == pytest.approx(2.0)
