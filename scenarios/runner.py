@@ -54,6 +54,8 @@ def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
     calibrated_entry = world.entry + np.asarray(scenario.insertion.calibration_error)
     data["needle"]["entry_point"] = tuple(float(v) for v in calibrated_entry)
     data["needle"]["direction"] = tuple(float(v) for v in world.direction)
+    # the tissue's compression time constant, as identified on the bench before the run
+    data["needle"]["axial_lag_time"] = float(scenario.world.lag_time)
     data["probe"]["slice_thickness"] = 2.0 * scenario.world.beam_half_width
     data["supervisor"]["target"] = tuple(float(v) for v in target)
     data["supervisor"]["insertion_speed"] = scenario.insertion.speed

@@ -67,8 +67,9 @@ PRESETS: dict[str, Callable[[int], ExportPreset]] = {"quick": quick_preset, "pap
 
 def export_sequence(sequence: SequencePlan, folder: Path, frame_step: int = 1, image_format: str = "jpg",
                     jpeg_quality: int = 90, progress: Callable[[int], None] | None = None,
-                    preset_name: str = "custom") -> dict:
-    """Simulate one sequence and write it; only the stored frames are rendered."""
+                    preset_name: str = "custom", count: int | None = None) -> dict:
+    """Simulate one sequence and write it (its first `count` raw frames if given); only the stored
+    frames are rendered."""
     world_config = sequence.world
     geometry = world_config.image.geometry()
     renderer = Renderer(geometry, sequence.medium, seed=sequence.render_seed)
@@ -83,7 +84,7 @@ def export_sequence(sequence: SequencePlan, folder: Path, frame_step: int = 1, i
     absent_count = 0
     with SequenceWriter(folder, meta=meta, frame_step=frame_step, image_format=image_format,
                         jpeg_quality=jpeg_quality) as writer:
-        for world, index in frames(sequence):
+        for world, index in frames(sequence, count):
             truth = world.ground_truth()
             image = renderer.render(world.snapshot()) if index % frame_step == 0 else None
             writer.add(truth.box, truth.absent, image)
@@ -102,9 +103,10 @@ def export_sequence(sequence: SequencePlan, folder: Path, frame_step: int = 1, i
             "absent_frames": absent_count}
 
 
-def _export_job(job) -> dict:
-    sequence, folder, frame_step, image_format, quality, preset_name = job
-    return export_sequence(sequence, folder, frame_step, image_format, quality, preset_name=preset_name)
+def _export_job(job, progress: Callable[[int], None] | None = None) -> dict:
+    sequence, folder, frame_step, image_format, quality, preset_name, count = job
+    return export_sequence(sequence, folder, frame_step, image_format, quality, progress=progress,
+                           preset_name=preset_name, count=count)
 
 
 def split_balanced(items: Seq[tuple[str, tuple]], fractions: dict[str, float], seed: int) -> dict[str, list[str]]:
@@ -128,31 +130,38 @@ def split_balanced(items: Seq[tuple[str, tuple]], fractions: dict[str, float], s
 
 
 def export_dataset(preset: ExportPreset, root: Path, seed: int = 0, workers: int = 1,
-                   show_progress: bool = True) -> dict:
-    """Export every sequence of the preset under root (which must exist and be empty)."""
+                   show_progress: bool = True, split: str | None = None, max_frames: int | None = None) -> dict:
+    """Export every sequence of the preset under root (which must exist and be empty).
+    `split`: export only that split's sequences (the split is the same as for the whole preset);
+    `max_frames`: only the first N raw frames of each sequence (e.g. a full-rate evaluation window)."""
     from tqdm import tqdm
 
     plans = [plan(setup) for setup in preset.setups]
-    total = sum(p.frame_count for p in plans)
-    results = []
-    with tqdm(total=total, unit="frame", desc=f"synth {preset.name}", disable=not show_progress,
-              dynamic_ncols=True) as bar:
-        if workers <= 1:
-            for p in plans:
-                results.append(export_sequence(p, root / p.setup.name, preset.frame_step, preset.image_format,
-                                               preset.jpeg_quality, progress=bar.update, preset_name=preset.name))
-        else:
-            jobs = [(p, root / p.setup.name, preset.frame_step, preset.image_format, preset.jpeg_quality,
-                     preset.name) for p in plans]
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for p, result in zip(plans, pool.map(_export_job, jobs)):
-                    results.append(result)
-                    bar.update(p.frame_count)
     strata = [(p.setup.name, (p.setup.medium, p.setup.case, p.setup.angle_deg, p.setup.speed)) for p in plans]
     if len({key for _, key in strata}) * 3 > len(strata):
         # too few videos per set-up to split each one 7:1:2: balance over medium x case instead
         strata = [(p.setup.name, (p.setup.medium, p.setup.case)) for p in plans]
     splits = split_balanced(strata, SPLIT_FRACTIONS, seed)
+    if split is not None:
+        if split not in splits:
+            raise ValueError(f"split {split!r}: allowed {', '.join(splits)}")
+        chosen = set(splits[split])
+        plans = [p for p in plans if p.setup.name in chosen]
+        splits = {split: [n for n in splits[split]]}
+    counts = [p.frame_count if max_frames is None else min(max_frames, p.frame_count) for p in plans]
+    results = []
+    with tqdm(total=sum(counts), unit="frame", desc=f"synth {preset.name}", disable=not show_progress,
+              dynamic_ncols=True) as bar:
+        jobs = [(p, root / p.setup.name, preset.frame_step, preset.image_format, preset.jpeg_quality, preset.name, n)
+                for p, n in zip(plans, counts)]
+        if workers <= 1:
+            for job in jobs:
+                results.append(_export_job(job, progress=bar.update))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for count, result in zip(counts, pool.map(_export_job, jobs)):
+                    results.append(result)
+                    bar.update(count)
     write_lists(root, splits)
     return {"preset": preset.name, "sequences": len(results), "raw_frames": sum(r["raw_frames"] for r in results),
             "images": sum(r["images"] for r in results),

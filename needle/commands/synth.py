@@ -25,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="paper preset: repetitions per set-up (default 2)")
     parser.add_argument("--frame-step", type=int, default=None, metavar="K",
                         help="store every K-th frame's image (the full-rate trajectory is always kept)")
+    parser.add_argument("--split", default=None, choices=("train", "val", "test"),
+                        help="export only this split's sequences (the same split as the whole preset's)")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N",
+                        help="only the first N raw frames of each sequence (e.g. a full-rate test window)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_json(parser)
 
@@ -36,6 +40,8 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--workers {args.workers}: must be >= 1")
     if args.frame_step is not None and args.frame_step < 1:
         raise UserError(f"--frame-step {args.frame_step}: must be >= 1")
+    if args.max_frames is not None and args.max_frames < 2:
+        raise UserError(f"--max-frames {args.max_frames}: must be >= 2")
     if args.repetitions is not None and args.repetitions < 1:
         raise UserError(f"--repetitions {args.repetitions}: must be >= 1")
     if args.preset == "paper":
@@ -50,7 +56,8 @@ def main(args: argparse.Namespace) -> int:
     out = prepare_out(args.out)
     started = time.perf_counter()
     summary = export_dataset(preset, out, seed=args.seed, workers=args.workers,
-                             show_progress=not (args.no_progress or args.json))
+                             show_progress=not (args.no_progress or args.json), split=args.split,
+                             max_frames=args.max_frames)
     summary["seconds"] = round(time.perf_counter() - started, 2)
     summary["out"] = str(out)
     if args.preview:

@@ -17,12 +17,24 @@ float64 inputs use math.exp (for gradcheck); float32 uses the fast expf.
 from __future__ import annotations
 
 import math
+import os
+import threading
 
+import numba
 import numpy as np
 import torch
 from llvmlite import ir
 from numba import njit, prange, types
 from numba.extending import intrinsic, overload
+
+# Threading layer: numba's OpenMP layer keeps its threads spinning after each kernel, and so does
+# torch's OpenMP pool; in one process on 2 cores they starve each other (measured: lite forward median
+# ~120-200 ms with "omp" vs ~16 ms with "workqueue"). workqueue threads sleep when idle. It is not
+# safe for concurrent launches from several Python threads, hence _LAUNCH_LOCK. An explicit
+# NUMBA_THREADING_LAYER in the environment wins.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
+_LAUNCH_LOCK = threading.Lock()
 
 _LOG2E = np.float32(1.44269504088896341)
 _LN2_HI = np.float32(0.693359375)
@@ -75,7 +87,9 @@ def _fexp_overload(x):
 
 @njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _forward_kernel(u, delta, A, Bt, Ct, Dv, y):
-    """u, delta, y: (b, D, L); A: (D, N); Bt, Ct: (b, G, L, N) time-major so the state loop is contiguous."""
+    """u, delta, y: (b, D, L); A: (D, N); Bt, Ct: (b, G, L, N) time-major so the state loop is contiguous.
+    Two passes per (batch, channel): all exp(delta A) first (a dependency-free loop LLVM vectorises),
+    then the recurrence (pure multiply-adds); measured ~2x faster than exp inside the recurrence."""
     batch, channels, length = u.shape
     groups = Bt.shape[1]
     nstate = A.shape[1]
@@ -85,16 +99,25 @@ def _forward_kernel(u, delta, A, Bt, Ct, Dv, y):
         d = item % channels
         g = d // per_group
         h = np.zeros(nstate, dtype=u.dtype)
+        abar = np.empty((length, nstate), dtype=u.dtype)
+        arow = A[d]
+        for t in range(length):
+            dt = delta[b, d, t]
+            for n in range(nstate):
+                abar[t, n] = fexp(dt * arow[n])
         skip = Dv[d]
         for t in range(length):
             dt = delta[b, d, t]
             ut = u[b, d, t]
             du = dt * ut
             acc = ut * skip
+            bt = Bt[b, g, t]
+            ct = Ct[b, g, t]
+            at = abar[t]
             for n in range(nstate):
-                hn = fexp(dt * A[d, n]) * h[n] + du * Bt[b, g, t, n]
+                hn = at[n] * h[n] + du * bt[n]
                 h[n] = hn
-                acc += hn * Ct[b, g, t, n]
+                acc += hn * ct[n]
             y[b, d, t] = acc
 
 
@@ -112,13 +135,15 @@ def _backward_kernel(u, delta, A, Bt, Ct, Dv, dy, du, ddelta, dA_items, dBt, dCt
         dh = np.empty(nstate, dtype=u.dtype)
         dA_local = np.empty(nstate, dtype=u.dtype)
         for d in range(g * per_group, (g + 1) * per_group):
+            arow = A[d]
             for t in range(length):
                 dt = delta[b, d, t]
-                du_t = dt * u[b, d, t]
                 for n in range(nstate):
-                    a = fexp(dt * A[d, n])
-                    abar[t, n] = a
-                    hs[t + 1, n] = a * hs[t, n] + du_t * Bt[b, g, t, n]
+                    abar[t, n] = fexp(dt * arow[n])
+            for t in range(length):
+                du_t = delta[b, d, t] * u[b, d, t]
+                for n in range(nstate):
+                    hs[t + 1, n] = abar[t, n] * hs[t, n] + du_t * Bt[b, g, t, n]
             for n in range(nstate):
                 dh[n] = 0.0
                 dA_local[n] = 0.0
@@ -160,8 +185,9 @@ class _SelectiveScanCPU(torch.autograd.Function):
         Bt = B.transpose(2, 3).contiguous()
         Ct = C.transpose(2, 3).contiguous()
         y = torch.empty_like(u, memory_format=torch.contiguous_format)
-        _forward_kernel(_as_numpy(u), _as_numpy(delta), _as_numpy(A), Bt.numpy(), Ct.numpy(),
-                        _as_numpy(D), y.numpy())
+        with _LAUNCH_LOCK:
+            _forward_kernel(_as_numpy(u), _as_numpy(delta), _as_numpy(A), Bt.numpy(), Ct.numpy(),
+                            _as_numpy(D), y.numpy())
         ctx.save_for_backward(u, delta, A, Bt, Ct, D)
         return y
 
@@ -175,9 +201,10 @@ class _SelectiveScanCPU(torch.autograd.Function):
         dBt = torch.zeros_like(Bt)
         dCt = torch.zeros_like(Ct)
         dD_items = u.new_empty(batch, channels)
-        _backward_kernel(_as_numpy(u), _as_numpy(delta), _as_numpy(A), Bt.numpy(), Ct.numpy(),
-                         _as_numpy(D), _as_numpy(dy), du.numpy(), ddelta.numpy(), dA_items.numpy(),
-                         dBt.numpy(), dCt.numpy(), dD_items.numpy())
+        with _LAUNCH_LOCK:
+            _backward_kernel(_as_numpy(u), _as_numpy(delta), _as_numpy(A), Bt.numpy(), Ct.numpy(),
+                             _as_numpy(D), _as_numpy(dy), du.numpy(), ddelta.numpy(), dA_items.numpy(),
+                             dBt.numpy(), dCt.numpy(), dD_items.numpy())
         return (du, ddelta, dA_items.sum(0), dBt.transpose(2, 3), dCt.transpose(2, 3), dD_items.sum(0))
 
 

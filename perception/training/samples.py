@@ -24,7 +24,7 @@ from needle.config import StrictModel
 from needle.perception.datasets.got10k import Sequence
 from needle.perception.model.config import ModelConfig
 from needle.perception.model.motion import descriptor_from_boxes
-from needle.perception.tracker import TrackerConfig, crop, search_region_side
+from needle.perception.tracker import TrackerConfig, box_to_crop, crop, search_region_side
 
 
 class AugmentConfig(StrictModel):
@@ -100,11 +100,8 @@ class TrackingSamples(torch.utils.data.Dataset):
         search = crop(image, tuple(centre), side, self.model.search_size)
         if aug is not None and rng.random() < aug.blur_probability:
             search = cv2.GaussianBlur(search, (0, 0), float(rng.uniform(0.3, aug.blur_sigma_max)))
-        scale = self.model.search_size / side
-        truth = raw_boxes[ref.raw]
-        origin = centre - side / 2
-        box = np.array([(truth[0] - origin[0]) * scale, (truth[1] - origin[1]) * scale,
-                        truth[2] * scale, truth[3] * scale], dtype=np.float32)
+        box = np.asarray(box_to_crop(raw_boxes[ref.raw], tuple(centre), side, self.model.search_size),
+                         dtype=np.float32)
         motion = descriptor_from_boxes(history, self.model.motion_length, self.model.motion) \
             if self.model.motion_tokens else np.zeros((0, 2), np.float32)
         return {
@@ -113,5 +110,5 @@ class TrackingSamples(torch.utils.data.Dataset):
             "motion": torch.from_numpy(np.ascontiguousarray(motion, dtype=np.float32)),
             "box": torch.from_numpy(box),
             "visible": torch.tensor(not bool(sequence.raw_absent[ref.raw])),
-            "scale": torch.tensor(1.0 / scale, dtype=torch.float32),   # image px per search px
+            "scale": torch.tensor(side / self.model.search_size, dtype=torch.float32),   # image px per search px
         }

@@ -24,7 +24,8 @@ from needle.perception.datasets.got10k import load_dataset
 from needle.perception.model import build_model
 from needle.perception.model.config import ModelConfig, preset
 from needle.perception.training.config import TrainConfig
-from needle.perception.training.loss import tracking_loss
+from needle.perception.model.loss import tracking_loss
+from needle.perception.model.prediction_head import head_targets
 from needle.perception.training.samples import TrackingSamples
 
 STATE_FORMAT = "needle-train-state"
@@ -111,6 +112,13 @@ def _forward(model, batch: dict, model_config: ModelConfig):
     return maps
 
 
+def _loss(maps: dict, batch: dict, model_config: ModelConfig) -> torch.Tensor:
+    side = maps["score"].shape[-1]
+    targets = head_targets(batch["box"], model_config.search_size, side, visible=batch["visible"])
+    return tracking_loss(maps, targets, model_config.search_size, visible=batch["visible"],
+                         box_on_invisible=True)["total"]
+
+
 def validate_epoch(model, loader, model_config: ModelConfig, device) -> dict:
     """Validation loss and tracking accuracy on un-augmented samples (centre error in image px)."""
     from needle.perception.model.prediction_head import decode
@@ -121,7 +129,7 @@ def validate_epoch(model, loader, model_config: ModelConfig, device) -> dict:
         for batch in loader:
             batch = _batch_to(batch, device)
             maps = _forward(model, batch, model_config)
-            loss, _ = tracking_loss(maps, batch["box"], batch["visible"], model_config.search_size)
+            loss = _loss(maps, batch, model_config)
             boxes, _ = decode(maps, model_config.search_size)
             centre_error = torch.linalg.norm((boxes[:, :2] + boxes[:, 2:] / 2) - (batch["box"][:, :2] + batch["box"][:, 2:] / 2), dim=1)
             errors.append((centre_error * batch["scale"]).cpu())
@@ -233,15 +241,16 @@ def train(config: TrainConfig, data: Path, out: Path, seed: int = 0, resume: Pat
         for batch in bar:
             batch = _batch_to(batch, device)
             maps = _forward(net, batch, model_config)
-            loss, parts = tracking_loss(maps, batch["box"], batch["visible"], model_config.search_size)
+            loss = _loss(maps, batch, model_config)
+            value = float(loss.detach())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
-            total += parts["loss"] * len(batch["box"])
+            total += value * len(batch["box"])
             count += len(batch["box"])
             rate = count * info.world_size / (time.perf_counter() - started)
-            bar.set_postfix(loss=f"{parts['loss']:.3f}", samples_s=f"{rate:.1f}")
+            bar.set_postfix(loss=f"{value:.3f}", samples_s=f"{rate:.1f}")
         train_loss = total / max(count, 1)
         if info.enabled:   # the epoch's mean loss over all ranks
             reduced = torch.tensor([total, float(count)], device=device)

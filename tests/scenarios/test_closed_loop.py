@@ -75,13 +75,15 @@ def test_replay_detects_changed_decisions(tmp_path):
     assert not replay(out).reproduced
 
 
-def test_fused_beats_open_loop_under_axial_loss(tmp_path):
-    _, fused = run(tmp_path, scenario_file(tmp_path, extra="[compare]\nestimator = \"fused\""), "fused", "--no-video")
-    _, open_loop = run(tmp_path, scenario_file(tmp_path, extra="[compare]\nestimator = \"open_loop\""), "open",
-                       "--no-video")
-    # 3 % of 10 mm of travel lost in the tissue: kinematics alone stops short by ~0.3 mm
-    assert abs(fused["targeting"]["along_path_mm"]) < abs(open_loop["targeting"]["along_path_mm"])
-    assert open_loop["targeting"]["along_path_mm"] < -0.2
+def test_ci_suite_compares_estimators(tmp_path, capsys):
+    assert main(["run", "--suite", "ci", "--out", str(tmp_path / "suite")]) == 0
+    rows = json.loads((tmp_path / "suite" / "suite.json").read_text())["rows"]
+    by = {row["estimator"]: row for row in rows}
+    assert set(by) == {"fused", "open_loop"}
+    # 3 % of 10 mm of stage travel lost in the tissue: kinematics alone stops ~0.3 mm short
+    assert abs(by["fused"]["along_path_mm"]) < abs(by["open_loop"]["along_path_mm"])
+    assert by["open_loop"]["along_path_mm"] < -0.2
+    assert "Mean |along-path targeting error|" in (tmp_path / "suite" / "comparison.md").read_text()
 
 
 def test_tip_invisible_is_detected_and_reacquired(tmp_path):

@@ -132,3 +132,23 @@ def test_sequence_spread_is_drawn_from_the_seed():
     truth = world.ground_truth()
     assert truth.in_view and not truth.absent
     assert world.entry[0] < -0.13 or world.entry[2] < 0.004
+
+
+def test_one_split_and_a_frame_window_can_be_exported(tmp_path):
+    from needle.drivers.sim.dataset_export import export_dataset, quick_preset
+    from needle.perception.datasets.got10k import load_dataset
+
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    export_dataset(quick_preset(), whole, show_progress=False)
+    part = tmp_path / "part"
+    part.mkdir()
+    summary = export_dataset(quick_preset(), part, show_progress=False, split="test", max_frames=10)
+    expected = (whole / "test.txt").read_text()
+    assert (part / "test.txt").read_text() == expected and (part / "list.txt").read_text() == expected
+    sequences = load_dataset(part, "test")
+    assert summary["sequences"] == len(sequences) >= 1
+    for sequence in sequences:
+        assert len(sequence) == 10
+        full = load_dataset(whole / sequence.name)[0]
+        assert (sequence.boxes == full.boxes[:10]).all()   # the same sequence, cut to its first frames

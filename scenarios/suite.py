@@ -1,0 +1,177 @@
+"""Scenario suites: `needle run --suite NAME` runs a set of scenarios and writes a comparison table.
+
+A suite file (scenarios/suites/NAME.toml, or any path) is TOML:
+
+    name = "comparison"
+    base = "default"                 # the embedded default scenario, or a scenario file (relative path)
+    estimators = ["fused", "open_loop", "tracker_only"]   # each scenario once per estimator
+    [overrides]                      # merged into the base scenario for every run
+    tracker = { kind = "simulated" }
+    [grid]                           # the cartesian product of dotted keys
+    "world.medium" = ["phantom", "tissue"]
+    [[runs]]                         # or explicit runs: a name plus overrides
+    name = "occluded-2s"
+    injections = [{ kind = "tip_invisible", t = 10.0, duration = 2.0 }]
+
+Each run is validated as a Scenario before anything runs, so a bad suite fails at once.
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from needle.config import StrictModel, read_toml, validate
+from needle.errors import ConfigError
+from needle.scenarios.schema import DEFAULT_SCENARIO, SCENARIO_DIR, Scenario
+
+SUITE_DIR = SCENARIO_DIR / "suites"
+
+
+class SuiteRun(StrictModel):
+    model_config = StrictModel.model_config | {"extra": "allow"}
+    name: str
+
+
+class SuiteFile(StrictModel):
+    name: str
+    description: str = ""
+    base: str = "default"
+    estimators: tuple[str, ...] = ("fused",)
+    overrides: dict[str, Any] = Field(default_factory=dict)
+    grid: dict[str, list] = Field(default_factory=dict)
+    runs: tuple[SuiteRun, ...] = ()
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    merged = copy.deepcopy(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def _set(data: dict, dotted: str, value) -> dict:
+    keys = dotted.split(".")
+    patch: dict = {}
+    node = patch
+    for key in keys[:-1]:
+        node = node.setdefault(key, {})
+    node[keys[-1]] = value
+    return _merge(data, patch)
+
+
+def _label(value) -> str:
+    text = f"{value:g}" if isinstance(value, float) else str(value)
+    return text.replace(".", "p").replace("-", "m").replace("/", "_")
+
+
+def find_suite(name: str) -> Path:
+    path = Path(name)
+    if path.suffix == ".toml" and path.is_file():
+        return path
+    candidate = SUITE_DIR / f"{name}.toml"
+    if candidate.is_file():
+        return candidate
+    known = ", ".join(sorted(p.stem for p in SUITE_DIR.glob("*.toml")))
+    raise ConfigError(f"--suite {name}: no such suite (known: {known}; or give a suite .toml file)")
+
+
+def expand(path: Path) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
+    """The suite's (run name, scenario) pairs, every one validated."""
+    suite = validate(SuiteFile, read_toml(path), source=str(path))
+    if suite.base == "default":
+        base = tomllib.loads(DEFAULT_SCENARIO.read_text())
+    else:
+        base = read_toml((path.parent / suite.base).resolve())
+    base = _merge(base, suite.overrides)
+    variants: list[tuple[str, dict]] = []
+    if suite.grid:
+        keys = list(suite.grid)
+        for values in itertools.product(*(suite.grid[k] for k in keys)):
+            data = base
+            for key, value in zip(keys, values):
+                data = _set(data, key, value)
+            variants.append(("_".join(_label(v) for v in values), data))
+    for run in suite.runs:
+        extra = run.model_dump(exclude={"name"})
+        variants.append((run.name, _merge(base, extra)))
+    if not variants:
+        variants.append((suite.name, base))
+    scenarios = []
+    for name, data in variants:
+        for estimator in suite.estimators:
+            data_e = _set(_set(data, "compare.estimator", estimator), "name", f"{name}__{estimator}")
+            scenarios.append((f"{name}__{estimator}", validate(Scenario, data_e, source=f"{path} run '{name}'")))
+    return suite, scenarios
+
+
+ROW_KEYS = ("scenario", "estimator", "end_reason", "along_path_mm", "total_mm", "in_beam_pct", "estimate_rms_mm",
+            "limit_violations", "reacquire_s", "wall_s")
+
+
+def summarise(name: str, scenario: Scenario, metrics: dict, wall: float) -> dict:
+    targeting = metrics.get("targeting", {})
+    losses = [loss["time_to_reacquire_s"] for loss in metrics.get("tracking_losses", [])
+              if loss.get("time_to_reacquire_s") is not None]
+    beam = metrics.get("tip_in_beam_fraction")
+    return {"scenario": name.rsplit("__", 1)[0], "estimator": scenario.compare.estimator,
+            "end_reason": metrics.get("end_reason"), "along_path_mm": targeting.get("along_path_mm"),
+            "total_mm": targeting.get("total_mm"), "in_beam_pct": None if beam is None else 100 * beam,
+            "estimate_rms_mm": metrics.get("estimate_error_mm", {}).get("rms"),
+            "limit_violations": metrics.get("limit_violations"),
+            "reacquire_s": max(losses) if losses else None, "wall_s": wall}
+
+
+def table(rows: list[dict]) -> str:
+    def cell(key, value):
+        if value is None:
+            return "-"
+        if isinstance(value, float):
+            return f"{value:+.2f}" if key == "along_path_mm" else f"{value:.2f}"
+        return str(value)
+
+    lines = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]
+    lines += ["| " + " | ".join(cell(k, r[k]) for k in ROW_KEYS) + " |" for r in rows]
+    by_estimator: dict[str, list[float]] = {}
+    for row in rows:
+        if row["along_path_mm"] is not None:
+            by_estimator.setdefault(row["estimator"], []).append(abs(row["along_path_mm"]))
+    lines.append("")
+    lines.append("Mean |along-path targeting error| per estimator: " + ", ".join(
+        f"{k} {sum(v) / len(v):.2f} mm ({len(v)} runs)" for k, v in by_estimator.items()))
+    return "\n".join(lines)
+
+
+def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output: bool = False) -> int:
+    from needle.commands.common import emit_json, prepare_out
+    from needle.scenarios.runner import run_scenario
+
+    path = find_suite(name)
+    suite, scenarios = expand(path)
+    out = prepare_out(out, default=Path("runs") / f"suite-{suite.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    rows = []
+    for index, (run_name, scenario) in enumerate(scenarios, start=1):
+        if not json_output:
+            sys.stderr.write(f"[{index}/{len(scenarios)}] {run_name}\n")
+        started = time.monotonic()
+        result = run_scenario(scenario, out / run_name, checkpoint)
+        rows.append(summarise(run_name, scenario, result.metrics, time.monotonic() - started))
+        (out / "suite.json").write_text(json.dumps({"suite": suite.name, "rows": rows}, indent=2) + "\n")
+    text = table(rows)
+    (out / "comparison.md").write_text(f"# Suite {suite.name}\n\n{suite.description}\n\n{text}\n")
+    if json_output:
+        emit_json({"suite": suite.name, "rows": rows})
+    else:
+        print(text)
+        print(f"\nwrote {out / 'comparison.md'} and {out / 'suite.json'}")
+    return 0
