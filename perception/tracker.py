@@ -170,6 +170,17 @@ class Tracker:
         cy = min(max(y + h / 2, 0.0), float(shape[0]))
         return (cx - w / 2, cy - h / 2, w, h)
 
+    def recentre(self, box) -> None:
+        """Search around `box` (x, y, w, h) from the next frame on, e.g. where a state estimator predicts
+        a lost tip. The template, the crop scale and the motion history stay as they are."""
+        x, y, w, h = (float(v) for v in box)
+        if not all(math.isfinite(v) for v in (x, y, w, h)):
+            raise UserError(f"tracker recentre: box {tuple(box)} must be finite")
+        if self._box is None:
+            raise UserError("tracker: call init(frame, box) before recentre(box)")
+        width, height = self._box[2], self._box[3]
+        self._box = (x + w / 2 - width / 2, y + h / 2 - height / 2, width, height)
+
     def track(self, frame) -> TipObservation:
         if self._template_state is None:
             raise UserError("tracker: call init(frame, box) before track(frame)")

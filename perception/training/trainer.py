@@ -120,7 +120,7 @@ def _loss(maps: dict, batch: dict, model_config: ModelConfig) -> torch.Tensor:
 
 
 def validate_epoch(model, loader, model_config: ModelConfig, device) -> dict:
-    """Validation loss and tracking accuracy on un-augmented samples (centre error in image px)."""
+    """Validation loss and re-localisation accuracy on fixed augmented samples (centre error in image px)."""
     from needle.perception.model.prediction_head import decode
 
     model.eval()
@@ -220,8 +220,10 @@ def train(config: TrainConfig, data: Path, out: Path, seed: int = 0, resume: Pat
                                          persistent_workers=config.workers > 0)
     val_loader = None
     if val_sequences and info.is_main:
-        val_set = TrackingSamples(val_sequences, model_config, augment=None, sample_every=config.sample_every,
-                                  seed=seed + 1)
+        # Validation draws the same augmentation but frozen (its epoch never changes): an un-shifted search
+        # crop would centre every tip and reward a model that just predicts the crop centre.
+        val_set = TrackingSamples(val_sequences, model_config, augment=config.augment,
+                                  sample_every=config.sample_every, seed=seed + 1)
         val_sampler = EpochSampler(len(val_set), config.val_samples, seed + 1, Distributed(), shuffle=config.val_samples is not None)
         val_loader = torch.utils.data.DataLoader(val_set, batch_size=config.batch_size, sampler=val_sampler,
                                                  num_workers=0)

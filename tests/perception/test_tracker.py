@@ -234,3 +234,17 @@ def test_tracker_satisfies_the_tip_tracker_protocol():
     assert callable(tracker.init) and callable(tracker.track)
     if getattr(TipTracker, "_is_runtime_protocol", False):
         assert isinstance(tracker, TipTracker)
+
+
+def test_recentre_moves_the_search_but_keeps_the_box_size():
+    import numpy as np
+    from needle.perception.model import build_model
+    from needle.perception.model.config import preset
+    from needle.perception.tracker import Tracker
+
+    tracker = Tracker(build_model(preset("lite")))
+    image = np.zeros((200, 300), np.uint8)
+    tracker.init(image, (100, 80, 20, 20))
+    tracker.recentre((150, 120, 10, 10))          # centre (155, 125)
+    x, y, w, h = tracker.box
+    assert (w, h) == (20, 20) and (x + w / 2, y + h / 2) == (155, 125)

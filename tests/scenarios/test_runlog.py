@@ -85,14 +85,10 @@ def test_garbage_is_refused(tmp_path):
         list(read_run_log(tmp_path / "junk.mcap"))
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can write to read-only folders")
-def test_unwritable_folder_is_a_storage_error(tmp_path):
-    tmp_path.chmod(0o500)
-    try:
-        with pytest.raises(LogStorageError):
-            RunLog(tmp_path / "log.mcap")
-    finally:
-        tmp_path.chmod(0o700)
+def test_unwritable_location_is_a_storage_error(tmp_path):
+    (tmp_path / "not_a_folder").write_text("a file where the run folder should be")
+    with pytest.raises(LogStorageError, match="cannot create the run log"):
+        RunLog(tmp_path / "not_a_folder" / "log.mcap")
 
 
 def test_full_disk_is_a_storage_error(tmp_path):
