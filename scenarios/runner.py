@@ -109,7 +109,7 @@ class ClosedLoopRun:
         if drives.transport == "direct":
             return DirectStages(self.world, self.clock, on_event=self._on_event)
         config = stage_bus_config(drives.interface, drives.channel, self.scenario.drive_cycle,
-                                  self.control_config.limits)
+                                  self.control_config.limits, simulated=not self.realtime)
         return CanStages(self.world, self.clock, config, drives.mocks, on_event=self._on_event)
 
     def _on_event(self, event: Event) -> None:

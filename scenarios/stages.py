@@ -65,15 +65,17 @@ class DirectStages:
         pass
 
 
-def stage_bus_config(interface: str, channel: str, cycle: float, limits) -> StageBusConfig:
-    """The master's configuration for the four axes, soft limits from the control layer's limits."""
+def stage_bus_config(interface: str, channel: str, cycle: float, limits, simulated: bool = True) -> StageBusConfig:
+    """The master's configuration for the four axes, soft limits from the control layer's limits.
+    On the sim clock the master may wait longer for a cycle's TPDOs (wall time does not count there;
+    a loaded machine must not look like a dropped frame)."""
     axes = []
     for node, name in enumerate(AXES, start=1):
         limit = getattr(limits, name)
         axes.append(AxisConfig(name=name, node_id=node, soft_limit_min=limit.position_min,
                                soft_limit_max=limit.position_max))
     return StageBusConfig(bus=BusConfig(interface=interface, channel=channel), axes=tuple(axes),
-                          cycle_period=cycle)
+                          cycle_period=cycle, pdo_wait=2.0 if simulated else 0.25)
 
 
 class CanStages:
