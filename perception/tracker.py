@@ -46,6 +46,11 @@ class TrackerConfig(StrictModel):
     # `needle bench tracker`), and the closed loop runs estimator, MPC and simulator beside the tracker.
     # The numba scan keeps its own 2 worker threads either way.
     threads: Optional[int] = Field(1, ge=1)
+    # Below this confidence the score map has no peak to trust (the tip is shadowed or out of the beam):
+    # the search region then coasts on the recent motion of the tip instead of jumping to a noise peak it
+    # could never come back from. The reported box is the coasted one, with the low confidence.
+    coast_below_confidence: float = Field(0.25, ge=0, le=1)
+    coast_history: int = Field(10, ge=1, description="frames of own motion averaged when coasting")
     # One dummy forward at the first init, so that JIT compilation / kernel-cache loading (numba,
     # CUDA) happens before the first real frame rather than as a ~1 s latency spike in the loop.
     warm_up: bool = True
@@ -198,6 +203,9 @@ class Tracker:
             boxes, confidence = self.model.decode(maps)
         bx, by, bw, bh = box_from_crop(boxes[0].tolist(), centre, self._side, mcfg.search_size)
         box = (bx, by, max(bw, 1e-3), max(bh, 1e-3))
+        if float(confidence[0]) < self.config.coast_below_confidence:
+            dx, dy = self.queue.recent_displacement(self.config.coast_history)
+            box = (x + dx, y + dy, w, h)
         self._box = self._keep_in_image(box, image.shape)
         self.queue.push(box)
         return TipObservation(t_acquired=t_acquired, box=box, confidence=float(confidence[0]),

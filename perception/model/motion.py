@@ -32,6 +32,15 @@ class MotionQueue:
     def push(self, box) -> None:
         self._corners.append((float(box[0]), float(box[1])))
 
+    def recent_displacement(self, frames: int) -> tuple[float, float]:
+        """Mean per-frame top-left displacement over the last `frames` entries (0 without history),
+        whatever the descriptor kind: the tracker coasts on it while it cannot see the tip."""
+        corners = np.asarray(self._corners, dtype=np.float64).reshape(-1, 2)[-(frames + 1):]
+        if len(corners) < 2:
+            return 0.0, 0.0
+        dx, dy = (corners[-1] - corners[0]) / (len(corners) - 1)
+        return float(dx), float(dy)
+
     def descriptor(self) -> np.ndarray:
         if self.kind == "none":
             return np.zeros((0, 2), dtype=np.float32)

@@ -248,3 +248,23 @@ def test_recentre_moves_the_search_but_keeps_the_box_size():
     tracker.recentre((150, 120, 10, 10))          # centre (155, 125)
     x, y, w, h = tracker.box
     assert (w, h) == (20, 20) and (x + w / 2, y + h / 2) == (155, 125)
+
+
+def test_low_confidence_coasts_on_recent_motion_instead_of_jumping():
+    import numpy as np
+    import torch
+    from needle.perception.model import build_model
+    from needle.perception.model.config import preset
+    from needle.perception.tracker import Tracker
+
+    tracker = Tracker(build_model(preset("lite")))
+    image = np.zeros((200, 300), np.uint8)
+    tracker.init(image, (100, 80, 20, 20))
+    for step in range(1, 6):                        # the tip moved 2 px right per frame so far
+        tracker.queue.push((100 + 2 * step, 80, 20, 20))
+    tracker._box = (110, 80, 20, 20)
+    # a score map with no trustworthy peak: the decoded box sits in a corner, confidence ~0
+    tracker.model.decode = lambda maps: (torch.tensor([[0.0, 0.0, 16.0, 16.0]]), torch.tensor([0.01]))
+    observation = tracker.track(image)
+    assert observation.confidence < 0.05
+    assert observation.box == (112.0, 80.0, 20, 20)   # coasted 2 px, not thrown to the corner
