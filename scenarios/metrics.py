@@ -62,19 +62,22 @@ def tracking_losses(t, absent, status) -> list[dict]:
     return events
 
 
-def limit_report(cycles: dict, limits, tolerance: float = 1e-6, rate_tolerance: float = 1e-3) -> tuple[int, dict]:
-    """Violations counted from the stage positions the world reached and the commanded setpoints."""
+def limit_report(cycles: dict, limits, cycle: float, tolerance: float = 1e-6, rate_tolerance: float = 1e-3,
+                 stop_time: float | None = None) -> tuple[int, dict]:
+    """Violations counted from the stage positions the world reached and the commanded setpoints.
+    Jerk is taken on the trajectory's own time base (one drive cycle per setpoint, whatever the wall
+    clock did) and checked up to `stop_time`: a quick stop decelerates at once, by design."""
     if not cycles.get("t"):
         return 0, {}
     t = np.asarray(cycles["t"])
     pos, vel = np.asarray(cycles["pos"]), np.asarray(cycles["vel"])
     cmd_vel, cmd_acc = np.asarray(cycles["cmd_vel"], dtype=float), np.asarray(cycles["cmd_acc"], dtype=float)
-    dt = np.diff(t)
+    before_stop = t[1:] < stop_time if stop_time is not None else np.ones(max(len(t) - 1, 0), dtype=bool)
     violations = 0
     per_axis = {}
     for k, axis in enumerate(AXES):
         limit = getattr(limits, axis)
-        jerk = np.abs(np.diff(cmd_acc[:, k]) / np.where(dt > 0, dt, np.nan)) if len(t) > 1 else np.array([])
+        jerk = np.abs(np.diff(cmd_acc[:, k]) / cycle)[before_stop] if len(t) > 1 else np.array([])
         jerk = jerk[np.isfinite(jerk)]
         out_of_range = int(np.sum((pos[:, k] < limit.position_min - tolerance) | (pos[:, k] > limit.position_max + tolerance)))
         too_fast = int(np.sum(np.abs(vel[:, k]) > limit.max_velocity * (1 + rate_tolerance)))
@@ -128,11 +131,12 @@ def run_metrics(recorder, end_reason: str) -> dict:
     for time_point, mode in zip(t, modes):
         if not timeline or timeline[-1]["mode"] != mode:
             timeline.append({"t": float(time_point), "mode": mode})
-    violations, per_axis = limit_report(recorder.cycles, control.limits,
-                                        control.safety.position_tolerance, control.safety.rate_tolerance)
+    faults = [e for e in recorder.events if isinstance(e, Fault)]
+    violations, per_axis = limit_report(recorder.cycles, control.limits, scenario.drive_cycle,
+                                        control.safety.position_tolerance, control.safety.rate_tolerance,
+                                        stop_time=min((f.t for f in faults), default=None))
     frame_compute = [a + b for a, b in zip(recorder.timings["tracker"], recorder.timings["plan"])]
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
-    faults = [e for e in recorder.events if isinstance(e, Fault)]
     losses = tracking_losses(t, absent, status)
     window = active & finite
     return {
