@@ -69,7 +69,15 @@ class ControlLoop:
         self._mode_seen = Mode.IDLE
 
     # ---------------------------------------------------------------- inputs
-    def add_encoder(self, sample: EncoderSample) -> None:
+    def add_encoder(self, sample: EncoderSample, now: float | None = None) -> None:
+        """`now`: when the sample arrived (the time a fault about it is logged at)."""
+        # homing re-references the positions: no jump check then
+        position = None if self.mode is Mode.HOMING else sample.position
+        faults = self.safety.check_sample(f"encoder:{sample.axis}", sample.t, position, sample.axis, now=now)
+        for fault in faults:
+            self.supervisor.report_fault(fault)
+        if any(f.code == "CLOCK_BACKWARDS" for f in faults):
+            return    # out of order: the encoder history keeps time order
         self.estimator.add_encoder(sample)
         self._latest[sample.axis] = sample
         status = getattr(sample, "status", None)
@@ -81,7 +89,10 @@ class ControlLoop:
         """For drives whose encoder samples do not carry a HOMED flag."""
         self._homed = bool(homed)
 
-    def add_frame(self, t_acquired: float) -> None:
+    def add_frame(self, t_acquired: float, now: float | None = None) -> None:
+        """`now`: when the frame arrived (the time a fault about it is logged at)."""
+        for fault in self.safety.check_sample("frames", float(t_acquired), now=now):
+            self.supervisor.report_fault(fault)
         self._frame_time = float(t_acquired) if self._frame_time is None else max(self._frame_time, t_acquired)
 
     def add_observation(self, obs: TipObservation, now: float | None = None) -> ObservationResult:
@@ -142,6 +153,8 @@ class ControlLoop:
                                          self.config.mpc.dt)
         for fault in verdict.faults:
             self.supervisor.report_fault(fault)
+        if moving and not result.success:
+            self.supervisor.report_fault(self.safety.plan_failed(t, result.status))
         if moving and result.success and not verdict.faults and not self.safety.tripped:
             hold = {a for a in AXES if a not in intent.moving_axes}
             if intent.needle_speed_bounds == (0.0, 0.0):

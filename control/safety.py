@@ -34,6 +34,7 @@ SOURCE = "control.safety"
 AXES = ("needle", "probe_x", "probe_y", "probe_z")
 IMAGING_MODES = frozenset({Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH, Mode.TARGET_REACHED})
 TRACKING_MODES = frozenset({Mode.INSERT, Mode.SEARCH})
+ENCODER_JUMP_SLACK = 2e-4   # m: encoder quantisation and sampling jitter on top of what the axis can move
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ class SafetyMonitor:
         self.last: dict[str, StageCommand] = {}
         self._stops: dict[str, _Stop] = {}
         self._lost_since: Optional[float] = None
+        self._samples: dict[str, tuple[float, Optional[float]]] = {}   # input stream -> (t, position)
         # the braking envelope allows one supervisor period plus the jerk ramp before deceleration
         self._grace = {a: config.mpc.dt + self.limits.axis(a).max_acceleration / self.limits.axis(a).max_jerk
                        for a in AXES}
@@ -102,6 +104,39 @@ class SafetyMonitor:
         if faults:
             self.tripped = True
         return faults
+
+    def check_sample(self, stream: str, t: float, position: Optional[float] = None,
+                     axis: Optional[str] = None, now: Optional[float] = None) -> list[Fault]:
+        """Plausibility of one input sample against the previous one of its stream: a timestamp
+        earlier than the last one (a clock that went backwards) and, for an encoder, a position step
+        that the axis cannot make in the time between the samples (an encoder jump: lost counts, a
+        slipped coupling) are faults (`position` None: no jump check, e.g. while the drives home and
+        re-reference their positions). A repeated timestamp is not (stale inputs are caught by age)."""
+        faults = []
+        previous = self._samples.get(stream)
+        if previous is not None:
+            t0, p0 = previous
+            if t < t0:
+                faults.append(self._fault(t0 if now is None else now, "CLOCK_BACKWARDS", f"{stream}: timestamp {t:.6f} s is "
+                                          f"{t0 - t:.6f} s earlier than the previous one ({t0:.6f} s)",
+                                          stream=stream, previous=t0, received=t))
+                return faults     # keep the latest good stamp: later samples are judged against it
+            if position is not None and p0 is not None and axis is not None and t > t0:
+                lim = self.limits.axis(axis)
+                dt = t - t0
+                reach = (lim.max_velocity * (1 + self.cfg.rate_tolerance) * dt + 0.5 * lim.max_acceleration * dt * dt
+                         + ENCODER_JUMP_SLACK)
+                if abs(position - p0) > reach:
+                    faults.append(self._fault(t, "ENCODER_JUMP", f"encoder '{axis}': position moved "
+                                              f"{(position - p0) * 1e3:+.3f} mm in {dt * 1e3:.1f} ms (at most "
+                                              f"{reach * 1e3:.3f} mm possible)", axis=axis, previous=p0,
+                                              received=position))
+        self._samples[stream] = (t, position)
+        return faults
+
+    def plan_failed(self, t: float, status: str) -> Fault:
+        """No verified plan while the stages may move: the controller cannot be trusted to steer."""
+        return self._fault(t, "MPC_FAILURE", f"no verified MPC plan in a motion mode ({status})", status=status)
 
     # ------------------------------------------------------------ commands
     def check_plan(self, t: float, mode: Mode, start: Mapping[str, tuple],
@@ -193,6 +228,13 @@ class SafetyMonitor:
         envelope = max(0.0, peak - 0.5 * lim.max_acceleration * max(0.0, t - stop.t - self._grace[axis]))
         if c.velocity * stop.velocity < 0 and abs(c.velocity) > ramp + tol:
             return "MOTION_NOT_ALLOWED", f"reverses motion ({why})"
+        # within the envelope, speed may only grow as a still-positive acceleration ramps down: at
+        # most a * dt in one cycle (the envelope alone would allow the whole a^2 / (2 j) in one step)
+        if c.velocity * prev.velocity > 0 or prev.velocity == 0.0:
+            push = prev.acceleration * math.copysign(1.0, prev.velocity if prev.velocity else c.velocity)
+            if abs(c.velocity) - abs(prev.velocity) > max(push, 0.0) * dt + tol:
+                return "MOTION_NOT_ALLOWED", (f"speeds up by {(abs(c.velocity) - abs(prev.velocity)) * 1e3:.3f} "
+                                              f"mm/s in one cycle while it must brake ({why})")
         if abs(c.velocity) > envelope + tol:
             return "MOTION_NOT_ALLOWED", (f"speed {abs(c.velocity) * 1e3:.3f} mm/s is not braking "
                                           f"(envelope {envelope * 1e3:.3f} mm/s; {why})")

@@ -88,6 +88,16 @@ class TrajectoryGenerator:
         # way keep a margin too and never start a cycle already committed to passing the limit)
         v_cap = self.max_velocity * (1.0 - TARGET_MARGIN)
         v = np.clip(v, -v_cap, v_cap)
+        # a target moving towards a position limit must be able to stop before it: cap the speed so that
+        # a jerk-limited stop from it, d(v) = v^2 / (2 a) + |v| a / (2 j), fits in the room left
+        # (otherwise ruckig would have to leave the limits and the generator falls back to a hard brake)
+        toward = np.where(v >= 0, self.position_max - clamped, clamped - self.position_min)
+        room = np.maximum(toward, 0.0)
+        c, b = 1.0 / (2.0 * self.max_acceleration), self.max_acceleration / (2.0 * self.max_jerk)
+        v_room = (-b + np.sqrt(b * b + 4.0 * c * room)) / (2.0 * c) * (1.0 - TARGET_MARGIN)
+        capped = np.abs(v) > v_room
+        v = np.sign(v) * np.minimum(np.abs(v), v_room)
+        acc[capped | (room <= 0.0)] = 0.0
         headroom = np.maximum(v_cap - np.sign(acc) * v, 0.0)
         acc = np.sign(acc) * np.minimum(np.abs(acc), np.sqrt(2.0 * self.max_jerk * headroom))
         held = np.array([a in hold for a in AXES])

@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator
 
 from needle.errors import ConfigError
 
@@ -20,6 +20,16 @@ class StrictModel(BaseModel):
     """Base for every configuration section: frozen, no unknown keys, validated defaults."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _booleans_are_booleans(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic's lax mode would read "no", "off" or 0 as False; a switch in a safety-relevant config
+        # must be written as true or false
+        field = cls.model_fields.get(info.field_name or "")
+        if field is not None and field.annotation is bool and not isinstance(value, bool):
+            raise ValueError(f"expected true or false, got {value!r}")
+        return value
 
 
 def _describe(error: dict[str, Any]) -> str:

@@ -2,7 +2,10 @@
 
 The recorder is the runner's only writer. Series for the metrics are kept in memory as plain lists
 (one entry per frame and per drive cycle); the log gets every record as it happens and is flushed
-at the frame rate, so a crash loses at most the frames since the last flush.
+at the frame rate, so a crash loses at most the frames since the last flush. When the storage
+refuses a write (disk full, read-only: LogStorageError), the log is left as it was at its last
+flush, `on_storage_error` tells the runner (which stops the stages), and the run goes on in memory
+only: metrics.json records the error (if that file can still be written).
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import numpy as np
 
 from needle.drivers.types import AXES
 from needle.events import Event, Fault
-from needle.scenarios.runlog import LOG_NAME, RunLog, to_plain
+from needle.scenarios.runlog import LOG_NAME, LogStorageError, RunLog, to_plain
 
 METRICS = "metrics.json"
 REPORT = "report.png"
@@ -43,17 +46,33 @@ class RunRecorder:
         self.observations: list[dict] = []
         self._video = None
         self._storage_error: Exception | None = None
+        self.on_storage_error = None        # callback(error), once, when the log storage fails
 
     # ------------------------------------------------------------------------- log
     def _write(self, topic: str, t: float, payload) -> None:
-        self.log.write(topic, t, payload)
+        self._guarded(self.log.write, topic, t, payload)
 
-    def journal(self, kind: str, t: float, payload) -> None:
+    def _guarded(self, action, *args) -> None:
+        if self._storage_error is not None:
+            return
+        try:
+            action(*args)
+        except LogStorageError as error:
+            self._storage_error = error
+            if self.on_storage_error is not None:
+                self.on_storage_error(error)
+
+    @property
+    def storage_error(self) -> Exception | None:
+        return self._storage_error
+
+    def journal(self, kind: str, t: float, payload, sent: bool = True) -> None:
         """Inputs and decisions of the control layer, in call order (what `needle replay` re-feeds).
-        `at` keeps the exact call time (the log's own timestamps are whole nanoseconds)."""
+        `at` keeps the exact call time (the log's own timestamps are whole nanoseconds). `sent`
+        (cycles): whether the commands reached the drives; the metrics judge only those that did."""
         self._write(f"control/{kind}", t, {"at": t, "value": payload})
         if kind == "cycle":
-            self._cycle(t, payload["commands"])
+            self._cycle(t, payload["commands"] if sent else ())
 
     def event(self, event: Event) -> None:
         self.events.append(event)
@@ -74,7 +93,7 @@ class RunRecorder:
         self.deadline_misses[what] = self.deadline_misses.get(what, 0) + 1
 
     def flush(self) -> None:
-        self.log.flush()
+        self._guarded(self.log.flush)
 
     # ---------------------------------------------------------------- series
     def _append(self, table: dict, **values) -> None:
@@ -133,9 +152,21 @@ class RunRecorder:
         if self._video is not None:
             self._video.close()
         metrics = run_metrics(self, end_reason)
-        (self.out / METRICS).write_text(json.dumps(to_plain(metrics), indent=2, allow_nan=False) + "\n")
+        if self._storage_error is not None:
+            metrics["log_storage_error"] = str(self._storage_error)
         self._write("run/end", self.series["t"][-1] if self.series.get("t") else 0.0,
                     {"end_reason": end_reason})
-        self.log.close()
+        try:
+            self.log.close()
+        except LogStorageError as error:
+            if self._storage_error is None:
+                raise
+            # the tail could not be written: the file ends at its last good flush (read_run_log reads it)
+        try:
+            (self.out / METRICS).write_text(json.dumps(to_plain(metrics), indent=2, allow_nan=False) + "\n")
+        except OSError as error:
+            if self._storage_error is None:
+                raise LogStorageError(f"{self.out / METRICS}: cannot write ({error.strerror})") from None
+            return metrics
         write_report(self, metrics, self.out / REPORT)
         return metrics

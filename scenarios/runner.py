@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -33,6 +33,7 @@ from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault, Severity
 from needle.geometry import box_around
+from needle.scenarios.frame_check import FrameCheck
 from needle.scenarios.injections import InjectionPlan
 from needle.scenarios.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
@@ -40,6 +41,7 @@ from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
 from needle.scenarios.trackers import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
+STEP_OVERRUN_PERIODS = 2.0   # real time: a control step (estimate + MPC + checks) longer than this many frame periods faults
 
 
 def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
@@ -85,23 +87,32 @@ class ClosedLoopRun:
         self.out = Path(out)
         self.progress = progress
         self.realtime = scenario.clock.mode == "realtime"
-        self.clock = WallClock() if self.realtime else SimClock()
+        self.clock = WallClock(origin=time.monotonic()) if self.realtime else SimClock()
         self.injections = InjectionPlan(scenario.injections)
+        self.injections.check_transport(scenario.drives.transport)
         world_config = self.injections.apply_to_world(scenario.world)
         self.world = World(world_config, seed=scenario.seed)
         self.control_config = control_config_for(scenario, self.world)
         self.geometry = self.world.geometry
         self.imaging = ImagingModel.from_config(self.control_config.probe, self.geometry)
         self.recorder = RunRecorder(self.out, scenario, self.control_config, self.world)
+        self.recorder.on_storage_error = self._on_storage_error
+        self.frame_check = FrameCheck(self.geometry)
         self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event,
                                 estimator=scenario.compare.estimator)
         self.loop.set_homed(True)
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
         self.tracker = build_tracker(scenario.tracker, self.world, self.imaging, scenario.seed)
+        if self.realtime:
+            from needle.scenarios.background_tracker import BackgroundTracker
+            self.tracker = BackgroundTracker(self.tracker, self.clock)
+        self._latest_observation = None
+        self._cycle_origin = 0.0        # real time: when cycle 0 was due (set as the loop starts)
         self.pending: list = []            # observations on their way to the estimator (arrival, obs)
         self.cycle_index = 0
-        self.t0_wall = time.monotonic()
+        self._plan_compute = 0.0           # s the last control step took (real time: overrun check)
+        self.injections.attach(self)
 
     # ---------------------------------------------------------------- wiring
     def _stages(self):
@@ -119,8 +130,24 @@ class ClosedLoopRun:
             self.recorder.journal("fault", event.t, event)
             self.loop.supervisor.report_fault(event)
 
-    def now(self) -> float:
-        return self.clock.now() if not self.realtime else time.monotonic() - self.t0_wall
+    def _on_storage_error(self, error: Exception) -> None:
+        # the log stops at its last flush; the run stops the stages and keeps its series in memory
+        self._on_event(Fault(self.clock.now(), "scenarios.recorder", "LOG_STORAGE", str(error),
+                             reaction="quick stop of every axis; the log keeps what was flushed before"))
+
+    def _stall(self, seconds: float, dt: float) -> None:
+        """A control step that overran by `seconds`: the drives get no new setpoints meanwhile (they
+        hold the last ones), the world and the encoders go on; then the overrun is a fault."""
+        t = self.clock.now()
+        for _ in range(max(1, int(math.ceil(seconds / dt - 1e-9)))):
+            self._drive_cycle((), dt)
+        self._overrun(t, seconds)
+
+    def _overrun(self, t: float, seconds: float) -> None:
+        self._on_event(Fault(self.clock.now(), "scenarios.runner", "STEP_OVERRUN",
+                             f"control step at t = {t:.3f} s took {seconds * 1e3:.1f} ms (period "
+                             f"{self.scenario.frame_period * 1e3:.1f} ms)", data={"step_s": seconds},
+                             reaction="quick stop of every axis"))
 
     # ---------------------------------------------------------------- the loop
     def run(self) -> RunResult:
@@ -131,7 +158,7 @@ class ClosedLoopRun:
         try:
             self.stages.start()
             self._drive_cycle(commands=(), dt=0.0)            # first encoder samples
-            frame = self.source.read()
+            frame = self._acquire()
             truth = self.world.ground_truth()
             self.tracker.init(frame, truth.box)                # the operator marks the tip once
             self.recorder.journal("init", frame.t_acquired, {"box": truth.box})
@@ -139,6 +166,8 @@ class ClosedLoopRun:
             started = False
             reached_at: Optional[float] = None
             stopped_at: Optional[float] = None
+            # real time: cycle deadlines count from here, not from the start-up (drives, tracker warm-up)
+            self._cycle_origin = self.clock.now() - self.cycle_index * dt
             while True:
                 t = self.clock.now()
                 if not started and t >= scenario.insertion.start_delay:
@@ -146,17 +175,26 @@ class ClosedLoopRun:
                     started = True
                 for _ in range(cycles):
                     commands = self.loop.cycle(self.clock.now() + dt)
-                    self.recorder.journal("cycle", self.clock.now() + dt, {"commands": commands})
+                    self.recorder.journal("cycle", self.clock.now() + dt, {"commands": commands},
+                                          sent=self.stages.sends_commands)
                     self._drive_cycle(commands, dt)
                     self.injections.each_cycle(self)
-                frame = self.injections.filter_frame(self, self.source.read())
+                frame = self.injections.filter_frame(self, self._acquire())
+                if frame is not None and not self.frame_check.accept(frame, self.clock.now(), self._on_event):
+                    frame = None
                 truth = self.world.ground_truth()
                 observation = None
                 if frame is not None:
-                    self.loop.add_frame(frame.t_acquired)
+                    self.loop.add_frame(frame.t_acquired, now=self.clock.now())
                     self.recorder.journal("frame", frame.t_acquired, {})
                     observation = self._track(frame)
                 step = self._plan(frame, observation, truth)
+                t = self.clock.now()
+                stall = self.injections.stall_due(t)
+                if stall > 0:
+                    self._stall(stall, dt)
+                elif self.realtime and self._plan_compute > STEP_OVERRUN_PERIODS * scenario.frame_period:
+                    self._overrun(t, self._plan_compute)
                 t = self.clock.now()
                 if self.injections.operator_stop_due(t):
                     self._on_event(Fault(t, "scenarios.operator", "OPERATOR_STOP", "operator stop requested",
@@ -186,8 +224,18 @@ class ClosedLoopRun:
         finally:
             self.stages.close()
             self.source.close()
+            if self.realtime:
+                self.tracker.close()
             metrics = self.recorder.close(end_reason)
         return RunResult(self.out, metrics, end_reason, self.recorder.events)
+
+    def _acquire(self):
+        """The next image. In real time it is stamped with the run clock at acquisition (the simulated
+        scanner's own stamp is the world's time, which only matches the wall clock while no cycle overruns)."""
+        frame = self.source.read()
+        if frame is not None and self.realtime and self.scenario.source.kind == "sim":
+            frame = replace(frame, t_acquired=self.clock.now())
+        return frame
 
     def _request(self, trigger: Trigger, t: float) -> None:
         self.loop.request(trigger)
@@ -197,29 +245,44 @@ class ClosedLoopRun:
         started = time.perf_counter()
         for command in commands:
             self.stages.command(command)
-        samples = self.stages.cycle()
+        samples = self.injections.filter_samples(self, self.stages.cycle())
         if dt > 0:
             self.world.step(dt)
             self.stages.after_step()
             if self.realtime:
-                self._wait_for(self.cycle_index * dt)
+                self._wait_for(self._cycle_origin + self.cycle_index * dt)
             else:
                 self.clock.advance(dt)
         self.cycle_index += 1
         for sample in samples.values():
-            self.loop.add_encoder(sample)
+            self.loop.add_encoder(sample, now=self.clock.now())
             self.recorder.journal("encoder", sample.t, sample)
         self.recorder.cycle_time(time.perf_counter() - started, dt)
+        if self.realtime:
+            self._collect_observation()
         self._deliver(self.clock.now())
 
+    def _collect_observation(self) -> None:
+        finished = self.tracker.poll()
+        if finished is None:
+            return
+        observation = self.injections.filter_observation(self, finished.observation, finished.frame)
+        self.recorder.timing("tracker", finished.compute_s)
+        self.pending.append(observation)
+        self._latest_observation = observation
+
     def _wait_for(self, deadline: float) -> None:
-        remaining = deadline - (time.monotonic() - self.t0_wall)
+        remaining = deadline - self.clock.now()
         if remaining > 0:
             time.sleep(remaining)
         else:
             self.recorder.deadline_miss("drive_cycle", -remaining)
 
     def _track(self, frame):
+        if self.realtime:
+            # the tracker works on its own thread; its observation is collected by a later drive cycle
+            self.tracker.submit(frame)
+            return self._latest_observation
         started = time.perf_counter()
         observation = self.injections.filter_observation(self, self.tracker.observe(frame), frame)
         compute = time.perf_counter() - started
@@ -245,6 +308,7 @@ class ClosedLoopRun:
         started = time.perf_counter()
         step = self.loop.plan(t)
         compute = time.perf_counter() - started
+        self._plan_compute = compute
         self.recorder.timing("plan", compute)
         self.recorder.timing("mpc", step.mpc.solve_time)
         self.recorder.journal("plan", t, {"mode": step.mode.value})
@@ -267,7 +331,6 @@ class ClosedLoopRun:
 
 
 def _with_latency(observation, latency: float):
-    from dataclasses import replace
     return replace(observation, latency=float(latency))
 
 

@@ -67,7 +67,9 @@ class DrivesSection(StrictModel):
 InjectionKind = Literal["tip_invisible", "tracker_failure", "tracker_nan", "tracker_off_image",
                         "tracker_wrong", "frames_stopped", "frames_frozen", "frames_corrupt",
                         "heartbeat_loss", "emcy_overcurrent", "following_error", "frozen_encoder",
-                        "can_frame_loss", "mpc_failure", "step_overrun", "clock_backwards", "operator_stop"]
+                        "can_frame_loss", "mpc_failure", "step_overrun", "clock_backwards", "operator_stop",
+                        "can_frame_delay", "can_bus_off", "encoder_jump", "frames_black", "frames_wrong_size",
+                        "tracker_inf", "log_storage_full", "log_unwritable", "encoder_clock_backwards"]
 
 
 class Injection(StrictModel):

@@ -30,6 +30,11 @@ class DirectStages:
     def start(self) -> None:
         pass
 
+    @property
+    def sends_commands(self) -> bool:
+        """Whether setpoints reach the axes now (not after a quick stop)."""
+        return not self.stopped
+
     def command(self, command) -> None:
         if not self.stopped:
             self.world.axes[command.axis].command(command.position, command.velocity)
@@ -58,7 +63,7 @@ class DirectStages:
     def faults(self) -> list[Fault]:
         return []
 
-    def inject(self, kind: str, axis: str) -> None:
+    def inject(self, kind: str, axis: str, cycles: int = 1) -> None:
         raise ValueError(f"injection '{kind}' needs drives.transport = 'canopen' (mock drives)")
 
     def close(self) -> None:
@@ -89,6 +94,7 @@ class CanStages:
         self.clock = clock
         self.config = config
         self.bus = StageBus(config, clock, on_event=on_event)
+        self.stopped = False
         mocked = tuple(a for a in config.axes if a.name in mocks)
         self.rig = MockRig(config.bus, {a.name: world.axes[a.name] for a in mocked}, mocked,
                            simulated=bool(getattr(clock, "is_simulated", False)), steps_axes=False) if mocked else None
@@ -99,14 +105,21 @@ class CanStages:
         self.bus.start()
         self.bus.enable()
 
+    @property
+    def sends_commands(self) -> bool:
+        """Whether setpoints reach the drives now (not after a fault or a quick stop)."""
+        return not self.bus.faulted and not self.stopped
+
     def command(self, command) -> None:
-        if not self.bus.faulted:
+        # after a fault or a quick stop the drives refuse setpoints until reset: send none
+        if not self.bus.faulted and not self.stopped:
             self.bus.command(command)
 
     def cycle(self) -> dict[str, EncoderSample]:
         return self.bus.cycle()
 
     def quick_stop(self, reason: str) -> None:
+        self.stopped = True
         self.bus.quick_stop_all(reason)
 
     def after_step(self) -> None:
@@ -115,12 +128,13 @@ class CanStages:
     def faults(self) -> list[Fault]:
         return self.bus.faults()
 
-    def inject(self, kind: str, axis: str) -> None:
+    def inject(self, kind: str, axis: str, cycles: int = 1) -> None:
+        """A MockFault for one drive (`cycles`: how many SYNCs a TPDO loss / delay burst lasts)."""
         from needle.drivers.mock import MockFault
 
         if self.rig is None or axis not in self.rig.drives:
             raise ValueError(f"injection '{kind}': axis '{axis}' is not a mock drive")
-        self.rig.drives[axis].inject(MockFault(kind))
+        self.rig.drives[axis].inject(MockFault(kind), cycles=cycles)
 
     def close(self) -> None:
         try:

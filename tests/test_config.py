@@ -52,3 +52,14 @@ def test_missing_file_and_bad_syntax(tmp_path):
         load_toml(tmp_path / "absent.toml", Example)
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_toml(write(tmp_path, "medium = \n"), Example)
+
+
+class Switches(StrictModel):
+    video: bool = True
+
+
+@pytest.mark.parametrize("text", ['video = "no"', "video = 0", 'video = "true"'])
+def test_booleans_must_be_true_or_false(tmp_path, text):
+    with pytest.raises(ConfigError, match="video.*expected true or false"):
+        load_toml(write(tmp_path, text + "\n"), Switches)
+    assert load_toml(write(tmp_path, "video = false\n"), Switches).video is False

@@ -33,12 +33,16 @@ class SimClock:
 
 
 class WallClock:
-    """Monotonic wall-clock seconds."""
+    """Monotonic wall-clock seconds, counted from `origin` (a time.monotonic() value; default 0, the
+    raw monotonic clock). A run starts its own clock at 0 so its logs read like sim-clock runs."""
 
     is_simulated = False
 
+    def __init__(self, origin: float = 0.0):
+        self.origin = float(origin)
+
     def now(self) -> float:
-        return time.monotonic()
+        return time.monotonic() - self.origin
 
 
 def is_simulated(clock) -> bool:

@@ -10,7 +10,10 @@ One `cycle()` is one control period:
 
 Every fault (heartbeat loss, EMCY, drive fault, PDO timeout, frozen encoder) is logged as a
 `needle.events.Fault` and answered the same way: quick stop of every axis, sent at once (not at the
-next cycle), and no motion command accepted until `reset_faults()`.
+next cycle), and no motion command accepted until `reset_faults()`. An interface that refuses to
+send (python-can CanError: bus-off, interface down) is the fault BUS_ERROR: nothing reaches the
+drives any more, so they keep their last setpoint (CSP without new targets holds position; real
+drives also quick-stop on their own communication watchdog, 0x6007), and every axis is latched.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from needle.drivers.can.axis import Cia402Axis
 from needle.drivers.can.clock import WallClock, is_simulated
 from needle.drivers.can.config import StageBusConfig
 from needle.drivers.can.errors import DriveError, MotionRefused
+from needle.drivers.can.frame_screen import FrameScreen
 from needle.drivers.can.watchdog import HeartbeatWatchdog
 from needle.drivers.types import EncoderSample
 from needle.events import Event, Fault, Severity
@@ -45,6 +49,8 @@ class StageBus:
         self._lock = threading.RLock()           # send path + fault latch
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = 0.1   # receive-thread poll: bounds how long close() waits
+        self.screen = FrameScreen()          # malformed / foreign frames -> events (see frame_screen)
+        self.network.listeners.append(self.screen)
         bus = self.config.bus
         try:
             self.network.connect(interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
@@ -63,6 +69,10 @@ class StageBus:
         self.cycles = 0
         self.first_fault_time: Optional[float] = None
         self.stopped_time: Optional[float] = None
+        self.bus_error: Optional[str] = None     # why the interface stopped sending, once it has
+        # sim clock: wall seconds to wait for a cycle's TPDOs (a fault injection that drops them
+        # lowers it, so a simulated burst costs no wall time)
+        self.pdo_wait = self.config.pdo_wait
 
     # --- life cycle --------------------------------------------------------------------------
     def start(self) -> None:
@@ -73,6 +83,10 @@ class StageBus:
             node.nmt.add_heartbeat_callback(lambda state, a=axis: self._on_heartbeat(a, state))
             node.emcy.add_callback(lambda emcy, a=axis: self._on_emcy(a, emcy))
         self.watchdog.arm(self._by_node)
+        for axis in self.axes.values():
+            tpdos = {pdo.cob_id: sum(var.length for var in pdo.map) // 8
+                     for pdo in axis.node.tpdo.map.values() if pdo.enabled}
+            self.screen.expect(axis.config.node_id, axis.name, tpdos)
         for axis in self.axes.values():
             axis.node.nmt.state = "OPERATIONAL"
         self.started = True
@@ -105,11 +119,14 @@ class StageBus:
         self._sync_times[counter] = now
         self._sync_times.pop((counter + 120 - 1) % 240 + 1, None)   # forget counters half a wrap old
         with self._lock:
-            for axis in self.axes.values():
-                axis.write_rpdos()
-            self.network.sync.transmit(counter)
-        if self.simulated:
-            deadline = time.monotonic() + self.config.pdo_wait
+            try:
+                for axis in self.axes.values():
+                    axis.write_rpdos()
+                self.network.sync.transmit(counter)
+            except can.CanError as exc:
+                self._on_bus_error(exc, now)
+        if self.simulated and self.bus_error is None:
+            deadline = time.monotonic() + self.pdo_wait
             for axis in self.axes.values():
                 axis.wait_for(counter, deadline - time.monotonic())
         samples: dict[str, EncoderSample] = {}
@@ -121,6 +138,8 @@ class StageBus:
                 self._raise_fault(axis, fault.code, fault.message, fault.data, now)
         if self.simulated:
             self.watchdog.check(now)
+        for code, message, data in self.screen.drain():
+            self._log(Event(now, "drivers.can", code, message, Severity.WARNING, data))
         self.cycles += 1
         if self.first_fault_time is not None and self.stopped_time is None and self.all_stopped():
             self.stopped_time = now
@@ -207,7 +226,7 @@ class StageBus:
         with self._lock:
             for axis in self.axes.values():
                 axis.latch_quick_stop()
-                axis.send_quick_stop_now()
+            self._send_quick_stops()
         self._log(Event(self.clock.now(), "drivers.can", "QUICK_STOP", f"quick stop of every axis ({reason})",
                         Severity.WARNING))
 
@@ -248,8 +267,35 @@ class StageBus:
             axis.latch_fault(code)
             for other in self.axes.values():
                 other.latch_quick_stop()
-                other.send_quick_stop_now()
+            self._send_quick_stops()
         self._log(Fault(t, f"drivers.can.{axis.name}", code, message, data=dict(data), reaction=REACTION))
+
+    def _send_quick_stops(self) -> None:
+        """Out-of-cycle quick-stop RPDOs to every drive (a dead interface is a BUS_ERROR fault)."""
+        if self.bus_error is not None:
+            return
+        try:
+            for axis in self.axes.values():
+                axis.send_quick_stop_now()
+        except can.CanError as exc:
+            self._on_bus_error(exc, self.clock.now())
+
+    def _on_bus_error(self, exc: Exception, t: float) -> None:
+        """The interface refused a frame (bus-off, error passive, interface down): report it once,
+        latch every axis; nothing is sent on this bus again until the master is restarted."""
+        if self.bus_error is not None:
+            return
+        self.bus_error = str(exc) or type(exc).__name__
+        if self.first_fault_time is None:
+            self.first_fault_time = t
+            self.stopped_time = None
+        for axis in self.axes.values():
+            axis.latch_fault("BUS_ERROR")
+        bus = self.config.bus
+        self._log(Fault(t, "drivers.can", "BUS_ERROR", f"CAN interface {bus.interface}:{bus.channel} cannot send "
+                        f"({type(exc).__name__}: {self.bus_error})", data={"error": self.bus_error},
+                        reaction="motion refused; the drives get no new setpoints and hold (their communication "
+                                 "watchdog quick-stops them)"))
 
     def _on_heartbeat(self, axis: Cia402Axis, nmt_state: int) -> None:
         self.watchdog.beat(axis.config.node_id)

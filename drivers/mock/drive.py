@@ -21,7 +21,7 @@ import canopen
 
 from needle.drivers.can import cia402 as ds
 from needle.drivers.can.config import DEFAULT_EDS, AxisConfig
-from needle.drivers.mock.faults import MockFault
+from needle.drivers.mock.faults import ENCODER_JUMP_M, MockFault
 from needle.drivers.sim.axis import StageAxis
 
 STILL_VELOCITY = 5e-5   # m/s: a stop ramp is over when the axis is this slow
@@ -352,6 +352,8 @@ class MockDrive:
             position, velocity = self._frozen
         else:
             position, velocity = self._position_counts(), self._velocity_counts()
+        if MockFault.ENCODER_JUMP in self.faults:
+            position += self.config.to_counts(ENCODER_JUMP_M)
         self._store(ds.STATUSWORD, self._statusword())
         self._store(ds.POSITION_ACTUAL, position)
         self._store(ds.VELOCITY_ACTUAL, velocity)

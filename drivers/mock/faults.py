@@ -11,6 +11,8 @@
 |                 |                                                           | max_missed_cycles                 |
 | DELAY_TPDO      | sends each TPDO pair one SYNC late for `cycles` SYNCs     | STALE samples (age known from the |
 |                 |                                                           | SYNC counter); PDO_TIMEOUT likewise|
+| ENCODER_JUMP    | position actual jumps by ENCODER_JUMP_M and stays offset  | ENCODER_JUMP (control safety:     |
+|                 | (lost counts, a slipped encoder coupling)                 | a step no axis can make) -> stop  |
 | DROP_RPDO       | ignores received RPDOs for `cycles` SYNCs (keeps the old  | following error grows; the drive  |
 |                 | setpoint, as after lost frames)                           | faults if it exceeds the window   |
 
@@ -31,3 +33,7 @@ class MockFault(str, Enum):
     DROP_TPDO = "drop_tpdo"
     DELAY_TPDO = "delay_tpdo"
     DROP_RPDO = "drop_rpdo"
+    ENCODER_JUMP = "encoder_jump"
+
+
+ENCODER_JUMP_M = 0.005   # m the reported position jumps by (ENCODER_JUMP)

@@ -89,7 +89,11 @@ class OpenIGTLinkSource(SourceBase):
             message = self._take(self.config.image_device)
             if message is not None:
                 self._update_probe()   # PLUS sends the transform of the same instant alongside
-                return self._frame(message)
+                problem = _image_problem(message)
+                if problem is None:
+                    return self._frame(message)
+                # a message this source cannot use is dropped with a warning, never a crash
+                self._event("MESSAGE_REJECTED", f"{self.source_id}: {problem}", Severity.WARNING)
             self._check_stall()
             if time.monotonic() >= end:
                 return None
@@ -100,7 +104,14 @@ class OpenIGTLinkSource(SourceBase):
         if device:
             message = self._take(device)
             if message is not None:
-                translation = np.asarray(message.matrix, dtype=float)[:3, 3] * 1e-3
+                matrix = np.asarray(getattr(message, "matrix", None), dtype=float) \
+                    if getattr(message, "message_type", "") == "TRANSFORM" else np.zeros(0)
+                if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+                    self._event("MESSAGE_REJECTED", f"{self.source_id}: '{device}' is a "
+                                f"{getattr(message, 'message_type', type(message).__name__)} message without a "
+                                "finite 4x4 matrix, not a TRANSFORM (probe pose unchanged)", Severity.WARNING)
+                    return
+                translation = matrix[:3, 3] * 1e-3
                 self.probe_pose = ProbePose(*map(float, translation))
 
     def _frame(self, message) -> Frame:
@@ -120,6 +131,23 @@ class OpenIGTLinkSource(SourceBase):
 
     def close(self) -> None:
         self.client.stop()
+
+
+def _image_problem(message) -> Optional[str]:
+    """Why an IMAGE-device message cannot be a frame (None if it can)."""
+    kind = getattr(message, "message_type", type(message).__name__)
+    device = getattr(message, "device_name", "?")
+    if kind != "IMAGE" or not hasattr(message, "image"):
+        return f"'{device}' sent a {kind} message, expected IMAGE"
+    try:
+        image, spacing = _plane(message)
+    except (ValueError, TypeError, IndexError, AttributeError, cv2.error) as exc:
+        return f"IMAGE '{device}' cannot be read ({type(exc).__name__}: {exc})"
+    if image.ndim != 2 or image.size == 0 or min(image.shape) < 2:
+        return f"IMAGE '{device}' is {'x'.join(map(str, image.shape)) or 'empty'} px, not a 2-D frame"
+    if not all(np.isfinite(v) and v > 0 for v in spacing):
+        return f"IMAGE '{device}' has pixel spacing {spacing} m (must be finite and > 0)"
+    return None
 
 
 def _plane(message) -> tuple[np.ndarray, tuple[float, float]]:

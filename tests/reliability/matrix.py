@@ -1,0 +1,209 @@
+"""The fault matrix as data: one row per fault, the short scenario it runs in, and how each run is
+measured (detection time, needle stopping distance). Used by test_fault_matrix.py and by
+fault_table.py (which prints the table for docs/fault_matrix.md)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from needle.config import loads_toml
+from needle.scenarios.runlog import LOG_NAME, read_run_log
+from needle.scenarios.runner import ClosedLoopRun
+from needle.scenarios.schema import Scenario
+
+T_FAULT = 4.4999       # s: the insertion runs from about 3.5 s; just before a frame, so detection times are not rounded up to it
+STOP_MODES = ("QUICK_STOP",)
+HOLD_MODES = ("TRACKING_LOST", "SEARCH", "FAULT", "QUICK_STOP")
+REST_SPEED = 1e-5      # m/s
+
+BASE = """
+name = "{name}"
+seed = 3
+[world]
+medium = "phantom"
+case = "in_plane_moving"
+insertion_angle_deg = 30.0
+curvature = 0.5
+[insertion]
+speed = 0.002
+target_depth = 0.04
+start_delay = 0.3
+hold = 0.5
+[tracker]
+kind = "{tracker}"
+[clock]
+duration = {duration}
+[drives]
+transport = "{transport}"
+channel = "rel-{name}"
+[output]
+video = false
+{extra}
+[[injections]]
+kind = "{kind}"
+t = {t}
+duration = {length}
+axis = "{axis}"
+"""
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str                 # the fault, as the matrix names it
+    kind: str                 # injection kind
+    codes: tuple              # event codes any one of which is the detection (the logged cause)
+    transport: str = "direct"
+    axis: str = "needle"
+    length: float = 0.0       # injection duration, s
+    tracker: str = "simulated"
+    final_modes: tuple = STOP_MODES
+    duration: float = 6.5     # run length, s
+    extra: str = ""
+    detection: str = ""       # how it is detected (for the table)
+    reaction: str = ""        # the designed reaction (for the table)
+    log_fails: bool = False   # the log itself is the victim: the cause is in metrics.json
+
+
+ROWS = (
+    Row("CAN frame loss burst (TPDOs of one drive, 0.3 s)", "can_frame_loss", ("PDO_TIMEOUT",), "canopen", length=0.3,
+        detection="master: no fresh TPDO for max_missed_cycles (3) SYNCs -> PDO_TIMEOUT",
+        reaction="quick stop of every axis, motion refused until reset"),
+    Row("CAN frame delay burst (TPDOs one SYNC late, 0.3 s)", "can_frame_delay", ("PDO_TIMEOUT",), "canopen", length=0.3,
+        detection="master: SYNC counter echo older than this SYNC for 3 SYNCs -> PDO_TIMEOUT",
+        reaction="quick stop of every axis"),
+    Row("heartbeat loss of one drive", "heartbeat_loss", ("HEARTBEAT_LOST",), "canopen", axis="probe_x",
+        detection="master heartbeat watchdog: no beat for heartbeat_timeout (150 ms)",
+        reaction="quick stop of every axis"),
+    Row("EMCY over-current", "emcy_overcurrent", ("EMCY",), "canopen", axis="probe_x",
+        detection="drive EMCY 0x2310 (and FAULT in the statusword)", reaction="quick stop of every axis"),
+    Row("EMCY following error (needle mechanism jams)", "following_error", ("EMCY",), "canopen",
+        detection="drive: following error > 0x6065 window for 0x6066 -> EMCY 0x8611", reaction="quick stop of every axis"),
+    Row("bus-off / interface error", "can_bus_off", ("BUS_ERROR",), "canopen",
+        detection="python-can raises CanError on send -> BUS_ERROR",
+        reaction="every axis latched; drives get no new setpoints and hold (CSP), watchdogs stop them"),
+    Row("frozen encoder (needle)", "frozen_encoder", ("ENCODER_FROZEN",), "canopen",
+        detection="master: position actual unchanged 5 SYNCs while the setpoint is beyond the following-error window",
+        reaction="quick stop of every axis"),
+    Row("encoder jump (needle, +5 mm)", "encoder_jump", ("ENCODER_JUMP",), "canopen",
+        detection="control safety: position step larger than v_max dt + a_max dt^2 / 2 + 0.2 mm",
+        reaction="fault -> quick stop (safety layer brakes every axis)"),
+    Row("US frames stopped", "frames_stopped", ("FRAME_STALE",), length=5.0,
+        detection="safety: no frame for frame_timeout (0.2 s) while imaging is needed", reaction="fault -> quick stop"),
+    Row("US frames frozen (same frame repeated)", "frames_frozen", ("FRAME_STALE",), length=5.0,
+        detection="safety: acquisition time does not advance for frame_timeout (0.2 s)", reaction="fault -> quick stop"),
+    Row("US frames corrupted: noise", "frames_corrupt", ("MODE_CHANGE",), length=5.0, tracker="ncc",
+        final_modes=HOLD_MODES,
+        detection="tracker confidence / estimator gate -> LOST -> TRACKING_LOST",
+        reaction="needle brakes and holds, probe searches; SEARCH timeout -> fault"),
+    Row("US frames corrupted: black", "frames_black", ("FRAME_STALE",), length=5.0,
+        detection="frame check rejects constant images; safety FRAME_STALE after 0.2 s", reaction="fault -> quick stop"),
+    Row("US frames corrupted: wrong size", "frames_wrong_size", ("FRAME_STALE",), length=5.0,
+        detection="frame check rejects a size the geometry does not describe; FRAME_STALE after 0.2 s",
+        reaction="fault -> quick stop"),
+    Row("tracker output NaN", "tracker_nan", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
+        detection="estimator: non-finite observation = miss -> LOST -> TRACKING_LOST",
+        reaction="needle brakes and holds, probe searches"),
+    Row("tracker output inf", "tracker_inf", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
+        detection="estimator: non-finite observation = miss -> LOST -> TRACKING_LOST",
+        reaction="needle brakes and holds, probe searches"),
+    Row("tracker output off-image", "tracker_off_image", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
+        detection="estimator chi-square gate rejects -> LOST -> TRACKING_LOST", reaction="needle brakes and holds"),
+    Row("tracker confidently wrong (+80, +40 px)", "tracker_wrong", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
+        detection="estimator chi-square gate rejects -> LOST -> TRACKING_LOST", reaction="needle brakes and holds"),
+    Row("tip invisible longer than allowed", "tip_invisible", ("SEARCH_TIMEOUT", "MODE_CHANGE"), length=10.0,
+        duration=8.0, extra="[control.supervisor]\nsearch_timeout = 1.5\n",
+        detection="lost_timeout (0.3 s) -> TRACKING_LOST; search_timeout -> FAULT",
+        reaction="needle brakes, probe searches, then fault -> quick stop"),
+    Row("MPC solver failure", "mpc_failure", ("MPC_FAILURE",), length=1.0,
+        detection="solver raises / reports failure / violates constraints -> MPC_FAILED, MPC_FAILURE fault",
+        reaction="braking reference, fault -> quick stop"),
+    Row("control step overrun (0.1 s stall)", "step_overrun", ("STEP_OVERRUN",), length=0.1,
+        detection="runner: step longer than its period (sim: modelled stall; real time: > 2 frame periods)",
+        reaction="drives hold the last setpoint during the stall; fault -> quick stop"),
+    Row("clock going backwards (frame timestamps -0.5 s)", "clock_backwards", ("CLOCK_BACKWARDS",), length=1.0,
+        detection="safety: an input timestamp earlier than the previous one of its stream",
+        reaction="fault -> quick stop"),
+    Row("clock going backwards (needle encoder timestamps -0.5 s)", "encoder_clock_backwards", ("CLOCK_BACKWARDS",),
+        length=1.0, detection="safety: an encoder timestamp earlier than the previous one of its axis",
+        reaction="fault -> quick stop (the sample is not fused)"),
+    Row("log storage full (ENOSPC)", "log_storage_full", ("LOG_STORAGE",), log_fails=True,
+        detection="the OS refuses the log write at the next flush -> LogStorageError",
+        reaction="fault -> quick stop; run continues in memory; log ends at its last flush"),
+    Row("log storage unwritable (EROFS)", "log_unwritable", ("LOG_STORAGE",), log_fails=True,
+        detection="the OS refuses the log write at the next flush -> LogStorageError",
+        reaction="fault -> quick stop; log ends at its last flush"),
+    Row("operator stop request", "operator_stop", ("OPERATOR_STOP",),
+        detection="operator request (immediate)", reaction="quick stop of every axis"),
+)
+
+
+def scenario_for(row: Row, t: float = T_FAULT) -> Scenario:
+    name = row.kind.replace("_", "-")
+    text = BASE.format(name=name, tracker=row.tracker, duration=row.duration, transport=row.transport,
+                       extra=row.extra, kind=row.kind, t=t, length=row.length, axis=row.axis)
+    return loads_toml(text, Scenario, source=f"fault matrix row {row.kind}")
+
+
+@dataclass
+class Outcome:
+    row: Row
+    out: Path
+    metrics: dict
+    events: list
+    t: np.ndarray               # drive-cycle times, s
+    needle: np.ndarray          # true needle stage position per cycle, m
+    needle_velocity: np.ndarray
+    detected_at: float | None
+    detected_by: str | None
+    stopping_distance: float | None   # m, needle travel from detection until at rest (its furthest point)
+    advance_after_rest: float | None  # m
+    series_t: list = field(default_factory=list)
+    final_motion: tuple = ()          # m each axis moved over the last 0.1 s of the run (at rest: ~0)
+
+    @property
+    def detection_time(self) -> float | None:
+        return None if self.detected_at is None else self.detected_at - T_FAULT
+
+
+def detection(events, row: Row, t_fault: float = T_FAULT):
+    """The first event after the injection that reports the fault: a Fault with one of the row's
+    codes, or (tracking faults) the mode change to TRACKING_LOST / FAULT."""
+    for event in events:
+        if event.t < t_fault - 1e-9:
+            continue
+        kind = type(event).__name__
+        if event.code in row.codes and (kind == "Fault" or event.code != "MODE_CHANGE"):
+            return event
+        if "MODE_CHANGE" in row.codes and event.code == "MODE_CHANGE" and \
+                event.data.get("to") in ("TRACKING_LOST", "FAULT"):
+            return event
+        if kind == "Fault" and event.code != "MODE_CHANGE":
+            return event        # any fault after the injection is its detection (e.g. a faster check)
+    return None
+
+
+def run_row(row: Row, out: Path, t_fault: float = T_FAULT) -> Outcome:
+    run = ClosedLoopRun(scenario_for(row, t_fault), out)
+    result = run.run()
+    cycles = run.recorder.cycles
+    t = np.asarray(cycles["t"])
+    pos = np.asarray(cycles["pos"])[:, 0]
+    vel = np.asarray(cycles["vel"])[:, 0]
+    event = detection(result.events, row, t_fault)
+    stopping = advance = None
+    if event is not None:
+        after = t >= event.t - 1e-12
+        p0 = float(np.interp(event.t, t, pos))
+        peak = int(np.flatnonzero(after)[np.argmax(pos[after])])
+        stopping = max(0.0, float(pos[peak] - p0))          # forward travel after detection
+        advance = float(np.max(pos[peak:]) - pos[peak])      # 0 by construction; kept for the table
+    return Outcome(row, out, result.metrics, result.events, t, pos, vel,
+                   None if event is None else float(event.t), None if event is None else event.code,
+                   stopping, advance, list(run.recorder.series["t"]),
+                   tuple(float(v) for v in np.ptp(np.asarray(cycles["pos"])[-10:], axis=0)))
+
+
+def log_records(out: Path):
+    return list(read_run_log(out / LOG_NAME))

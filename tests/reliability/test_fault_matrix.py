@@ -1,0 +1,63 @@
+"""One test per fault-matrix row (docs/fault_matrix.md), each a short run of the real closed loop on
+simulated hardware (mock CANopen drives on a python-can virtual bus for the drive and bus faults).
+
+For every row: no limit violation; the fault is detected and the event is logged with its cause;
+the needle does not advance after detection beyond its braking travel and is at rest at the end;
+the run ends in the row's designed safe state (QUICK_STOP: every axis at rest; tracking faults:
+the needle held while the probe may search); what was logged before the fault is intact; and
+`needle replay` reproduces the run's decisions from its log."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from matrix import REST_SPEED, ROWS, T_FAULT, log_records, run_row  # noqa: E402
+
+from needle.scenarios.replay import replay
+
+MAX_STOPPING = 1e-3    # m: a sanity bound (2 mm/s braked at 0.2 m/s^2 travels ~0.01 mm plus the reaction)
+
+
+@pytest.mark.parametrize("row", ROWS, ids=[r.kind for r in ROWS])
+def test_fault_matrix_row(row, tmp_path):
+    outcome = run_row(row, tmp_path / "run")
+    metrics = outcome.metrics
+
+    assert metrics["limit_violations"] == 0, metrics["axes"]
+    # detected, by the designed check
+    assert outcome.detected_at is not None, f"{row.kind}: no detection; events {metrics['event_counts']}"
+    assert outcome.detected_by in row.codes, (outcome.detected_by, row.codes)
+    assert outcome.detected_at >= T_FAULT - 1e-9
+    # the needle: braking travel only, then at rest until the end
+    assert outcome.stopping_distance is not None and 0.0 <= outcome.stopping_distance < MAX_STOPPING
+    after = outcome.t >= outcome.detected_at
+    assert np.max(outcome.needle[after]) <= outcome.needle[after][0] + outcome.stopping_distance + 1e-12
+    assert outcome.final_motion[0] <= REST_SPEED * 0.1    # at rest (positions: a jammed axis' velocity is the sim's)
+    assert outcome.needle[-1] >= np.max(outcome.needle[after]) - 1e-4     # held where it stopped
+    # the designed safe state
+    assert metrics["final_mode"] in row.final_modes, metrics["mode_timeline"]
+    if metrics["final_mode"] == "QUICK_STOP":
+        assert all(m <= REST_SPEED * 0.1 for m in outcome.final_motion), outcome.final_motion
+    # logged with its cause, and the earlier data intact
+    records = log_records(outcome.out)
+    logged_plans = [r for r in records if r.topic == "control/plan" and r.payload["at"] < T_FAULT]
+    assert len(logged_plans) == sum(1 for t in outcome.series_t if t < T_FAULT)
+    assert {"control/encoder", "control/cycle", "truth/frame", "events"} <= {r.topic for r in records}
+    if row.log_fails:
+        saved = json.loads((outcome.out / "metrics.json").read_text())
+        assert "LOG_STORAGE" in [f["code"] for f in saved["faults"]] and saved["log_storage_error"]
+        assert not any(r.topic == "run/end" for r in records)     # the log ends at its last good flush
+    else:
+        causes = [r.payload for r in records if r.topic == "events" and r.payload["code"] == outcome.detected_by
+                  and r.payload["t"] >= T_FAULT - 1e-9]
+        assert causes and causes[0]["message"], f"{row.kind}: cause not in the log"
+        assert any(r.topic == "run/end" for r in records)
+    # the log replays: the same inputs give the same decisions (an injected solver failure is
+    # internal to the control layer and is not re-injected by replay)
+    if row.kind != "mpc_failure":
+        result = replay(outcome.out)
+        assert result.reproduced, result.summary()
+        assert result.truncated == row.log_fails
