@@ -23,7 +23,10 @@ class BackgroundTracker:
         self.tracker = tracker
         self.clock = clock
         self.name = getattr(tracker, "name", "tracker")
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker")
+        # one core for the tracker, the other for the drive cycles: numba's thread count is per thread, and
+        # its parallel scan would otherwise take both cores and starve the 90 Hz loop on a 2-core machine
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker",
+                                            initializer=_one_numba_thread)
         self._future: Optional[Future] = None
         self._frame = None
         self._recentre = None
@@ -68,3 +71,11 @@ class BackgroundTracker:
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _one_numba_thread() -> None:
+    try:
+        import numba
+        numba.set_num_threads(1)
+    except ImportError:   # the scan has no numba kernel to restrict
+        pass

@@ -109,6 +109,7 @@ class ClosedLoopRun:
             self.tracker = BackgroundTracker(self.tracker, self.clock)
         self._latest_observation = None
         self._cycle_origin = 0.0        # real time: when cycle 0 was due (set as the loop starts)
+        self._world_synced = 0.0        # real time: run-clock time the world was last stepped to
         self.pending: list = []            # observations on their way to the estimator (arrival, obs)
         self.cycle_index = 0
         self._plan_compute = 0.0           # s the last control step took (real time: overrun check)
@@ -168,6 +169,7 @@ class ClosedLoopRun:
             stopped_at: Optional[float] = None
             # real time: cycle deadlines count from here, not from the start-up (drives, tracker warm-up)
             self._cycle_origin = self.clock.now() - self.cycle_index * dt
+            self._world_synced = self.clock.now()
             while True:
                 t = self.clock.now()
                 if not started and t >= scenario.insertion.start_delay:
@@ -247,11 +249,16 @@ class ClosedLoopRun:
             self.stages.command(command)
         samples = self.injections.filter_samples(self, self.stages.cycle())
         if dt > 0:
-            self.world.step(dt)
-            self.stages.after_step()
             if self.realtime:
+                # the bench moves in real time: the world advances by the wall time that really passed
+                now = self.clock.now()
+                self.world.step(max(0.0, now - self._world_synced))
+                self._world_synced = now
+                self.stages.after_step()
                 self._wait_for(self._cycle_origin + self.cycle_index * dt)
             else:
+                self.world.step(dt)
+                self.stages.after_step()
                 self.clock.advance(dt)
         self.cycle_index += 1
         for sample in samples.values():
