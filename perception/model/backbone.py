@@ -9,6 +9,13 @@ from torch import nn
 from needle.perception.model.config import ModelConfig
 
 
+def _shortcut(in_ch: int, out_ch: int, stride: int) -> nn.Module | None:
+    """ResNet's projection shortcut where a block changes resolution or width (None: identity)."""
+    if stride == 1 and in_ch == out_ch:
+        return None
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False), nn.BatchNorm2d(out_ch))
+
+
 class Bottleneck(nn.Module):
     expansion = 4
 
@@ -22,10 +29,7 @@ class Bottleneck(nn.Module):
         self.conv3 = nn.Conv2d(width, out_ch, 1, bias=False)
         self.bn3 = nn.BatchNorm2d(out_ch)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False),
-                                            nn.BatchNorm2d(out_ch))
+        self.downsample = _shortcut(in_ch, out_ch, stride)
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
@@ -43,10 +47,7 @@ class BasicBlock(nn.Module):
         self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False)
         self.bn2 = nn.BatchNorm2d(out_ch)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False),
-                                            nn.BatchNorm2d(out_ch))
+        self.downsample = _shortcut(in_ch, out_ch, stride)
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
