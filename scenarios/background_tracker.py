@@ -74,6 +74,14 @@ class BackgroundTracker:
 
 
 def _one_numba_thread() -> None:
+    # the drive cycles and the CAN threads must win the CPU over the tracker: lower this thread's
+    # scheduling priority (Linux applies nice values per thread)
+    try:
+        import os
+        import threading
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):
+        pass
     try:
         import numba
         numba.set_num_threads(1)

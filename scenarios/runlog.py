@@ -12,6 +12,7 @@ import enum
 import json
 import os
 import struct
+import threading
 import time
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple
@@ -77,6 +78,8 @@ class RunLog:
         self._sequence = 0
         self._fsync_interval = fsync_interval_s
         self._last_fsync = time.monotonic()
+        self._syncing = threading.Event()
+        self._sync_thread: threading.Thread | None = None
         self._closed = False
         self._guard(lambda: self._start(metadata or {}))
 
@@ -116,15 +119,29 @@ class RunLog:
         def act():
             self._writer.flush()
             now = time.monotonic()
-            if now - self._last_fsync >= self._fsync_interval:
-                os.fsync(self._file.fileno())
+            if now - self._last_fsync >= self._fsync_interval and not self._syncing.is_set():
+                # fsync can block for tens of ms: it runs beside the control loop, one at a time (a killed
+                # process loses nothing the OS already has; fsync only guards against power loss)
                 self._last_fsync = now
+                self._syncing.set()
+                self._sync_thread = threading.Thread(target=self._fsync, name="runlog-fsync", daemon=True)
+                self._sync_thread.start()
         self._guard(act)
+
+    def _fsync(self) -> None:
+        try:
+            os.fsync(self._file.fileno())
+        except (OSError, ValueError):   # closed meanwhile, or the disk failed: the next write reports it
+            pass
+        finally:
+            self._syncing.clear()
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        if self._sync_thread is not None:
+            self._sync_thread.join()
         try:
             self._writer.finish()
             self._file.flush()
