@@ -19,12 +19,11 @@ from needle.control.config import ControlConfig
 from needle.control.encoder_history import EncoderHistory
 from needle.control.estimator import ObservationResult, Outcome
 from needle.control.model import ImagingModel, NeedleModel
-from needle.control.types import StateEstimate, TrackingStatus
+from needle.control.types import AXES, StateEstimate, TrackingStatus
 from needle.errors import DataError
 from needle.events import Event
 from needle.geometry import ImageGeometry
 
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 
 
 class _EncoderBased:

@@ -38,10 +38,9 @@ from needle.events import Event, Severity
 
 from needle.control.config import ControlConfig
 from needle.control.model import NeedleModel, brake
-from needle.control.types import StageCommand
+from needle.control.types import AXES, StageCommand
 
 SOURCE = "control.mpc"
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 NEEDLE, PX, PY, PZ = range(4)
 
 _SOLVER_OPTIONS = {

@@ -28,10 +28,9 @@ from needle.events import Event, Fault
 from needle.control.config import AxisLimit, ControlConfig
 from needle.control.model import brake, braking_distance
 from needle.control.supervisor import MOVING_AXES, Mode, tip_sigma_max
-from needle.control.types import StageCommand, StateEstimate, TrackingStatus
+from needle.control.types import AXES, StageCommand, StateEstimate, TrackingStatus
 
 SOURCE = "control.safety"
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 IMAGING_MODES = frozenset({Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH, Mode.TARGET_REACHED})
 TRACKING_MODES = frozenset({Mode.INSERT, Mode.SEARCH})
 ENCODER_JUMP_SLACK = 2e-4   # m: encoder quantisation and sampling jitter on top of what the axis can move

@@ -21,10 +21,9 @@ from needle.events import Event, Severity
 
 from needle.control.config import ControlConfig
 from needle.control.model import brake
-from needle.control.types import StageCommand
+from needle.control.types import AXES, StageCommand
 
 SOURCE = "control.trajectory"
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 _OK = (Result.Working, Result.Finished)
 TARGET_MARGIN = 0.02
 

@@ -8,6 +8,10 @@ from typing import Optional
 import numpy as np
 
 
+# The stage axes, in the order every control array and command tuple uses.
+AXES = ("needle", "probe_x", "probe_y", "probe_z")
+
+
 class TrackingStatus(str, Enum):
     TRACKING = "tracking"
     SEARCHING = "searching"

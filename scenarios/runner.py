@@ -294,7 +294,7 @@ class ClosedLoopRun:
         observation = self.injections.filter_observation(self, self.tracker.observe(frame), frame)
         compute = time.perf_counter() - started
         latency = compute if self.realtime else self.scenario.tracker.latency
-        observation = _with_latency(observation, latency)
+        observation = replace(observation, latency=float(latency))
         self.recorder.timing("tracker", compute)
         self.pending.append(observation)
         self._deliver(self.clock.now())
@@ -335,10 +335,6 @@ class ClosedLoopRun:
         if self.recorder.frames % self.scenario.output.flush_every == 0:
             self.recorder.flush()
         return step
-
-
-def _with_latency(observation, latency: float):
-    return replace(observation, latency=float(latency))
 
 
 def run_scenario(scenario: Scenario, out: Path, checkpoint: Optional[Path] = None,

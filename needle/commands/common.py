@@ -65,6 +65,3 @@ def _json_default(value):
         return str(value)
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
-
-def not_available(command: str, issue: int) -> int:
-    raise UserError(f"'needle {command}' is not available in this build yet (tracked in issue {issue})")

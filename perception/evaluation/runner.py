@@ -50,11 +50,13 @@ def frames_of(sequence: Sequence) -> Iterable[Frame]:
     """The sequence's stored images as Frames on the recorded clock (fps from meta, else 30)."""
     fps = sequence.fps or 30.0
     spacing = sequence.mm_per_px
+    geometry = None
     for index in range(len(sequence)):
-        image = sequence.load_image(index)
-        h, w = image.shape
-        geometry = (ImageGeometry(w, h, spacing[0] * 1e-3, spacing[1] * 1e-3) if spacing
-                    else ImageGeometry(w, h))
+        image = sequence.load_image(index)   # checks that every frame has the first one's size
+        if geometry is None:
+            h, w = image.shape
+            geometry = (ImageGeometry(w, h, spacing[0] * 1e-3, spacing[1] * 1e-3) if spacing
+                        else ImageGeometry(w, h))
         raw = int(sequence.raw_index[index])
         yield Frame(image=image, t_acquired=raw / fps, geometry=geometry, source_id=sequence.name, index=raw)
 
