@@ -1,14 +1,30 @@
-"""The tracker on its own thread, for real-time runs: the drive cycles keep their 90 Hz deadlines while
-the tracker works on a frame (~25 ms on this CPU), and each observation reaches the estimator when it
-is done, with its measured latency. One frame in flight at a time: a frame that arrives while the
-tracker is still busy is not tracked (counted), as on a real scanner feeding a slower tracker."""
+"""The tracker off the control thread, for real-time runs: the drive cycles keep their 90 Hz deadlines
+while the tracker works on a frame (~25 ms on this CPU), and each observation reaches the estimator when
+it is done, with its measured latency. One frame in flight at a time: a frame that arrives while the
+tracker is still busy is not tracked (counted), as on a real scanner feeding a slower tracker.
+
+Two ways to run it, with the same calls (`init`, `recentre`, `submit`, `busy`, `poll`, `close`):
+- `TrackerProcess` (image trackers): the tracker in its own process. Its Python work (a forward pass
+  of the lite model is thousands of small ops) then never holds the control process's interpreter
+  lock, so the CANopen master, the mock drives and their receive threads get their slots on time.
+- `BackgroundTracker` (the simulated tracker, which reads the world's ground truth): a thread.
+"""
 from __future__ import annotations
 
+import multiprocessing
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Optional
+
+from needle.errors import UserError
+
+START_TIMEOUT_S = 120.0      # spawn + imports + model load + numba compile on a slow, busy machine
+# the tracker thread shares the control process: lower its priority so that the drive cycles win the CPU.
+# A tracker process keeps the default: it holds no lock the control process needs, and a lowered
+# priority there only starves it (frames skipped) while the control process sleeps most of each cycle.
+THREAD_NICENESS = 10
 
 
 @dataclass(frozen=True)
@@ -18,70 +34,208 @@ class Finished:
     compute_s: float
 
 
-class BackgroundTracker:
-    def __init__(self, tracker, clock):
-        self.tracker = tracker
+class TrackerFailed(RuntimeError):
+    """The tracker raised, or its process ended: the run stops (the runner's fault path)."""
+
+
+class _OneFrameInFlight:
+    """What both ways share: at most one frame in flight, re-centring applied between frames, and no
+    finished observation lost (one that finishes between a poll and the next submit is kept)."""
+
+    def __init__(self, clock):
         self.clock = clock
-        self.name = getattr(tracker, "name", "tracker")
-        # one core for the tracker, the other for the drive cycles: numba's thread count is per thread, and
-        # its parallel scan would otherwise take both cores and starve the 90 Hz loop on a 2-core machine
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker",
-                                            initializer=_one_numba_thread)
-        self._future: Optional[Future] = None
         self._frame = None
         self._recentre = None
-        self._lock = threading.Lock()
+        self._in_flight = False
+        self._finished: Optional[Finished] = None
         self.skipped = 0
 
-    def init(self, frame, box) -> None:
-        self.tracker.init(frame, box)
-
     def recentre(self, box) -> None:
-        with self._lock:          # applied between frames, never during a forward pass
-            self._recentre = box
+        self._recentre = box          # sent with the next frame, never applied during a forward pass
 
     def busy(self) -> bool:
-        return self._future is not None and not self._future.done()
+        return self._in_flight and not self._done()
 
     def submit(self, frame) -> bool:
         if self.busy():
             self.skipped += 1
             return False
-        with self._lock:
-            box, self._recentre = self._recentre, None
-        if box is not None:
-            self.tracker.recentre(box)
+        if self._in_flight:
+            self._finished = self._collect()     # done but not yet polled: the next poll delivers it
+        box, self._recentre = self._recentre, None
         self._frame = frame
-        self._future = self._executor.submit(self._run, frame)
+        self._in_flight = True
+        self._start(frame, box)
         return True
-
-    def _run(self, frame) -> tuple[object, float]:
-        started = time.perf_counter()
-        observation = self.tracker.observe(frame)
-        return observation, time.perf_counter() - started
 
     def poll(self) -> Optional[Finished]:
         """The finished observation, stamped with its real latency (acquisition to now), if any."""
-        if self._future is None or not self._future.done():
+        if self._finished is not None:
+            finished, self._finished = self._finished, None
+            return finished
+        if not self._in_flight or not self._done():
             return None
-        observation, compute = self._future.result()
-        self._future = None
+        return self._collect()
+
+    def _collect(self) -> Finished:
+        observation, compute = self._result()
+        self._in_flight = False
         latency = max(0.0, self.clock.now() - observation.t_acquired)
         return Finished(replace(observation, latency=latency), self._frame, compute)
+
+    # the way's own part
+    def _start(self, frame, box) -> None:
+        raise NotImplementedError
+
+    def _done(self) -> bool:
+        raise NotImplementedError
+
+    def _result(self) -> tuple[object, float]:
+        raise NotImplementedError
+
+
+class BackgroundTracker(_OneFrameInFlight):
+    """The tracker on one worker thread of this process."""
+
+    def __init__(self, tracker, clock):
+        super().__init__(clock)
+        self.tracker = tracker
+        self.name = getattr(tracker, "name", "tracker")
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker",
+                                            initializer=_tracker_thread_setup, initargs=(THREAD_NICENESS,))
+        self._future: Optional[Future] = None
+
+    def init(self, frame, box) -> None:
+        self.tracker.init(frame, box)
+
+    def _start(self, frame, box) -> None:
+        self._future = self._executor.submit(_observe, self.tracker, frame, box)
+
+    def _done(self) -> bool:
+        return self._future.done()
+
+    def _result(self) -> tuple[object, float]:
+        try:
+            return self._future.result()
+        except Exception as exc:
+            raise TrackerFailed(f"tracker {self.name}: {exc}") from exc
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
 
-def _one_numba_thread() -> None:
-    # the drive cycles and the CAN threads must win the CPU over the tracker: lower this thread's
-    # scheduling priority (Linux applies nice values per thread)
+class TrackerProcess(_OneFrameInFlight):
+    """An image tracker (MambaXCTrack, NCC) built and run in a spawned process from its scenario section.
+    Frames go over a pipe (a 492 x 856 frame is 0.4 MB: ~1 ms), observations come back."""
+
+    def __init__(self, section, clock):
+        super().__init__(clock)
+        from needle.scenarios.trackers import image_tracker_checkpoint
+
+        if section.kind != "ncc":
+            image_tracker_checkpoint(section)        # a missing checkpoint is refused here, in one line
+        context = multiprocessing.get_context("spawn")   # fork would copy torch's thread pools and locks
+        self._conn, child = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child, section), name="needle-tracker", daemon=True)
+        self._process.start()
+        child.close()
+        self._reply: Optional[tuple] = None
+        reply = self._receive(START_TIMEOUT_S, "start")
+        self.name = reply[1]
+
+    def init(self, frame, box) -> None:
+        self._conn.send(("init", frame, box))
+        self._receive(START_TIMEOUT_S, "init")
+
+    def _start(self, frame, box) -> None:
+        self._reply = None
+        self._conn.send(("observe", frame, box))
+
+    def _done(self) -> bool:
+        if self._reply is None and self._conn.poll():
+            self._reply = self._receive(0.0, "observe")
+        return self._reply is not None
+
+    def _result(self) -> tuple[object, float]:
+        _, observation, compute = self._reply
+        self._reply = None
+        return observation, compute
+
+    def _receive(self, timeout: float, what: str) -> tuple:
+        if not self._conn.poll(timeout):
+            raise TrackerFailed(f"tracker process: no answer to '{what}' within {timeout:.0f} s")
+        try:
+            reply = self._conn.recv()
+        except (EOFError, OSError):
+            raise TrackerFailed(f"tracker process ended (exit code {self._process.exitcode}) during '{what}'") from None
+        if reply[0] == "error":
+            if reply[2]:
+                raise UserError(reply[1])
+            raise TrackerFailed(f"tracker process, '{what}': {reply[1]}")
+        return reply
+
+    def close(self) -> None:
+        try:
+            self._conn.send(("close",))
+        except (OSError, ValueError):
+            pass
+        self._process.join(timeout=5.0)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(timeout=5.0)
+        self._conn.close()
+
+
+def _observe(tracker, frame, box) -> tuple[object, float]:
+    if box is not None:
+        tracker.recentre(box)
+    started = time.perf_counter()
+    observation = tracker.observe(frame)
+    return observation, time.perf_counter() - started
+
+
+def _serve(conn, section) -> None:
+    """The tracker process: build the tracker, then answer init / observe until 'close' or the pipe ends."""
+    import traceback
+
+    from needle.scenarios.trackers import build_image_tracker
+
+    _tracker_thread_setup(niceness=0)
     try:
-        import os
-        import threading
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-    except (AttributeError, OSError):
-        pass
+        tracker = build_image_tracker(section)
+        conn.send(("ready", tracker.name))
+    except UserError as exc:
+        conn.send(("error", str(exc), True))
+        return
+    except Exception:
+        conn.send(("error", traceback.format_exc(limit=3), False))
+        return
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return       # the control process is gone
+        try:
+            if message[0] == "close":
+                return
+            if message[0] == "init":
+                tracker.init(message[1], message[2])
+                conn.send(("ok",))
+            elif message[0] == "observe":
+                conn.send(("observation", *_observe(tracker, message[1], message[2])))
+        except Exception:
+            conn.send(("error", traceback.format_exc(limit=3), False))
+
+
+def _tracker_thread_setup(niceness: int) -> None:
+    # Linux applies nice values per thread: the control thread keeps its own
+    if niceness:
+        try:
+            import os
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+        except (AttributeError, OSError):
+            pass
+    # one core for the tracker: numba's parallel scan would otherwise take both cores of a 2-core machine
     try:
         import numba
         numba.set_num_threads(1)

@@ -163,6 +163,7 @@ def run_metrics(recorder, end_reason: str) -> dict:
         "axes": per_axis,
         "compute_s": {name: _stats(values) for name, values in recorder.timings.items()},
         "deadline_misses": {"frame": frame_misses, **recorder.deadline_misses},
+        "deadline_lateness_s": {name: _stats(values) for name, values in recorder.lateness.items()},
         "clock": scenario.clock.mode,
         "transport": scenario.drives.transport,
         "tracker": scenario.tracker.kind,

@@ -43,6 +43,7 @@ class RunRecorder:
         self.cycles: dict[str, list] = {}
         self.timings: dict[str, list[float]] = {"tracker": [], "plan": [], "mpc": [], "cycle": []}
         self.deadline_misses: dict[str, int] = {"drive_cycle": 0, "frame": 0}
+        self.lateness: dict[str, list[float]] = {}      # real time: s each deadline was missed by (0: met)
         self.observations: list[dict] = []
         self._video = None
         self._storage_error: Exception | None = None
@@ -86,11 +87,14 @@ class RunRecorder:
     def timing(self, name: str, seconds: float) -> None:
         self.timings.setdefault(name, []).append(float(seconds))
 
-    def cycle_time(self, seconds: float, period: float) -> None:
+    def cycle_time(self, seconds: float) -> None:
         self.timings["cycle"].append(float(seconds))
 
-    def deadline_miss(self, what: str, late_by: float) -> None:
-        self.deadline_misses[what] = self.deadline_misses.get(what, 0) + 1
+    def deadline(self, what: str, slack: float) -> None:
+        """One real-time deadline: `slack` s to spare (negative: missed by that much)."""
+        self.lateness.setdefault(what, []).append(max(0.0, -float(slack)))
+        if slack < 0:
+            self.deadline_misses[what] = self.deadline_misses.get(what, 0) + 1
 
     def flush(self) -> None:
         self._guarded(self.log.flush)

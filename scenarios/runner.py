@@ -1,8 +1,9 @@
 """The closed loop: world -> scanner -> tracker -> estimator -> supervisor -> MPC -> ruckig -> drives.
 
 One frame period is `cycles_per_frame` drive cycles (commands out, SYNC, encoder samples in, the
-world steps), then one image: the scanner renders it, the tracker runs on it, the observation
-reaches the estimator after its latency, and the control layer plans the next frame period.
+world steps) and one image: the scanner renders it, the tracker runs on it, the observation
+reaches the estimator after its latency, and the control layer plans the next frame period (sim
+clock: after the period's last drive cycle; real time: the work is spread over its first two).
 
 Clocks: `sim` advances a simulation clock by exactly one drive cycle per cycle (deterministic for a
 seed; the tracker's latency is the scenario's modelled value); `realtime` paces every cycle on the
@@ -28,6 +29,7 @@ from needle.control.controller import ControlLoop
 from needle.control.model import ImagingModel
 from needle.control.supervisor import Mode, Trigger
 from needle.control.types import TrackingStatus
+from needle.drivers.can import BusConfig
 from needle.drivers.can.clock import SimClock, WallClock
 from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
@@ -103,10 +105,13 @@ class ClosedLoopRun:
         self.loop.set_homed(True)
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
-        self.tracker = build_tracker(scenario.tracker, self.world, self.imaging, scenario.seed)
-        if self.realtime:
-            from needle.scenarios.background_tracker import BackgroundTracker
-            self.tracker = BackgroundTracker(self.tracker, self.clock)
+        self.tracker = self._tracker()
+        # which drive cycle of the frame period acquires the image and which one plans: on the sim clock
+        # both come after the last cycle; in real time the frame's work is spread over the first two
+        # cycles (rendering and planning ~3 ms each), so that no 11 ms cycle carries all of it
+        cycles = scenario.clock.cycles_per_frame
+        self._acquire_slot = 0 if self.realtime else cycles - 1
+        self._plan_slot = min(1, cycles - 1) if self.realtime else cycles - 1
         self._latest_observation = None
         self._cycle_origin = 0.0        # real time: when cycle 0 was due (set as the loop starts)
         self._world_synced = 0.0        # real time: run-clock time the world was last stepped to
@@ -120,9 +125,20 @@ class ClosedLoopRun:
         drives = self.scenario.drives
         if drives.transport == "direct":
             return DirectStages(self.world, self.clock, on_event=self._on_event)
-        config = stage_bus_config(drives.interface, drives.channel, self.scenario.drive_cycle,
-                                  self.control_config.limits, simulated=not self.realtime)
-        return CanStages(self.world, self.clock, config, drives.mocks, on_event=self._on_event)
+        bus = BusConfig(interface=drives.interface, channel=drives.channel, port=drives.port)
+        config = stage_bus_config(bus, self.scenario.drive_cycle, self.control_config.limits, simulated=not self.realtime)
+        return CanStages(self.world, self.clock, config, drives.mocks, on_event=self._on_event,
+                         mock_process=drives.mock_process)
+
+    def _tracker(self):
+        section = self.scenario.tracker
+        if not self.realtime:
+            return build_tracker(section, self.world, self.imaging, self.scenario.seed)
+        from needle.scenarios.background_tracker import BackgroundTracker, TrackerProcess
+
+        if section.kind == "simulated":      # reads the world's ground truth: stays in this process
+            return BackgroundTracker(build_tracker(section, self.world, self.imaging, self.scenario.seed), self.clock)
+        return TrackerProcess(section, self.clock)
 
     def _on_event(self, event: Event) -> None:
         self.recorder.event(event)
@@ -168,29 +184,23 @@ class ClosedLoopRun:
             reached_at: Optional[float] = None
             stopped_at: Optional[float] = None
             # real time: cycle deadlines count from here, not from the start-up (drives, tracker warm-up)
-            self._cycle_origin = self.clock.now() - self.cycle_index * dt
+            self._cycle_origin = self.clock.now() - (self.cycle_index - 1) * dt   # first one due in one cycle
             self._world_synced = self.clock.now()
             while True:
                 t = self.clock.now()
                 if not started and t >= scenario.insertion.start_delay:
                     self._request(Trigger.START, t)
                     started = True
-                for _ in range(cycles):
+                for k in range(cycles):
                     commands = self.loop.cycle(self.clock.now() + dt)
                     self.recorder.journal("cycle", self.clock.now() + dt, {"commands": commands},
                                           sent=self.stages.sends_commands)
                     self._drive_cycle(commands, dt)
                     self.injections.each_cycle(self)
-                frame = self.injections.filter_frame(self, self._acquire())
-                if frame is not None and not self.frame_check.accept(frame, self.clock.now(), self._on_event):
-                    frame = None
-                truth = self.world.ground_truth()
-                observation = None
-                if frame is not None:
-                    self.loop.add_frame(frame.t_acquired, now=self.clock.now())
-                    self.recorder.journal("frame", frame.t_acquired, {})
-                    observation = self._track(frame)
-                step = self._plan(frame, observation, truth)
+                    if k == self._acquire_slot:
+                        frame, observation, truth = self._frame()
+                    if k == self._plan_slot:
+                        step = self._plan(frame, observation, truth)
                 t = self.clock.now()
                 stall = self.injections.stall_due(t)
                 if stall > 0:
@@ -231,6 +241,19 @@ class ClosedLoopRun:
             metrics = self.recorder.close(end_reason)
         return RunResult(self.out, metrics, end_reason, self.recorder.events)
 
+    def _frame(self):
+        """The frame period's image: acquired, checked, handed to the tracker."""
+        frame = self.injections.filter_frame(self, self._acquire())
+        if frame is not None and not self.frame_check.accept(frame, self.clock.now(), self._on_event):
+            frame = None
+        truth = self.world.ground_truth()
+        observation = None
+        if frame is not None:
+            self.loop.add_frame(frame.t_acquired, now=self.clock.now())
+            self.recorder.journal("frame", frame.t_acquired, {})
+            observation = self._track(frame)
+        return frame, observation, truth
+
     def _acquire(self):
         """The next image. In real time it is stamped with the run clock at acquisition (the simulated
         scanner's own stamp is the world's time, which only matches the wall clock while no cycle overruns)."""
@@ -245,6 +268,7 @@ class ClosedLoopRun:
 
     def _drive_cycle(self, commands, dt: float) -> None:
         started = time.perf_counter()
+        slept = 0.0
         for command in commands:
             self.stages.command(command)
         samples = self.injections.filter_samples(self, self.stages.cycle())
@@ -255,7 +279,7 @@ class ClosedLoopRun:
                 self.world.step(max(0.0, now - self._world_synced))
                 self._world_synced = now
                 self.stages.after_step()
-                self._wait_for(self._cycle_origin + self.cycle_index * dt)
+                slept = self._wait_for(self._cycle_origin + self.cycle_index * dt)
             else:
                 self.world.step(dt)
                 self.stages.after_step()
@@ -264,7 +288,7 @@ class ClosedLoopRun:
         for sample in samples.values():
             self.loop.add_encoder(sample, now=self.clock.now())
             self.recorder.journal("encoder", sample.t, sample)
-        self.recorder.cycle_time(time.perf_counter() - started, dt)
+        self.recorder.cycle_time(time.perf_counter() - started - slept)
         if self.realtime:
             self._collect_observation()
         self._deliver(self.clock.now())
@@ -278,12 +302,15 @@ class ClosedLoopRun:
         self.pending.append(observation)
         self._latest_observation = observation
 
-    def _wait_for(self, deadline: float) -> None:
+    def _wait_for(self, deadline: float) -> float:
+        """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted)."""
         remaining = deadline - self.clock.now()
-        if remaining > 0:
-            time.sleep(remaining)
-        else:
-            self.recorder.deadline_miss("drive_cycle", -remaining)
+        self.recorder.deadline("drive_cycle", remaining)
+        if remaining <= 0:
+            return 0.0
+        started = time.perf_counter()
+        time.sleep(remaining)
+        return time.perf_counter() - started
 
     def _track(self, frame):
         if self.realtime:

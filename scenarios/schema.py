@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, Optional
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from needle.config import StrictModel, load_toml, loads_toml
 from needle.control.config import ControlConfig
@@ -59,9 +59,13 @@ class DrivesSection(StrictModel):
         "direct", description="direct: the controller commands the simulated axes in-process; "
                               "canopen: real CANopen traffic to mock (or real) drives")
     interface: str = Field("virtual", description="python-can interface (virtual, socketcan, ...)")
-    channel: str = Field("needle-run", description="python-can channel (e.g. can0, vcan0)")
+    channel: str = Field("needle-run", description="python-can channel (e.g. can0, vcan0, a multicast group)")
+    port: Optional[int] = Field(None, ge=1, le=65535, description="udp_multicast: UDP port (runs side by side "
+                                                                  "need different ports)")
     mocks: tuple[str, ...] = Field(("needle", "probe_x", "probe_y", "probe_z"),
                                    description="axes served by mock drives on the same bus")
+    mock_process: bool = Field(False, description="run the mock drives in their own process, like separate "
+                                                  "hardware (needs interface = 'udp_multicast' or 'socketcan')")
 
 
 InjectionKind = Literal["tip_invisible", "tracker_failure", "tracker_nan", "tracker_off_image",
@@ -107,6 +111,20 @@ class Scenario(StrictModel):
     compare: ComparisonSection = ComparisonSection()
     injections: tuple[Injection, ...] = ()
     output: OutputSection = OutputSection()
+
+    @model_validator(mode="after")
+    def _mock_process_needs(self):
+        d = self.drives
+        if d.mock_process and d.transport == "canopen":
+            if d.interface == "virtual":
+                raise ValueError("drives.mock_process = true needs a CAN interface that crosses processes: set "
+                                 "drives.interface = 'udp_multicast' (channel: a multicast group such as "
+                                 "'239.74.163.2') or 'socketcan' (channel 'vcan0' / 'can0'); 'virtual' "
+                                 "reaches only its own process")
+            if self.clock.mode != "realtime":
+                raise ValueError("drives.mock_process = true runs the mock drives on the wall clock: set "
+                                 "clock.mode = 'realtime' (or mock_process = false for the deterministic sim clock)")
+        return self
 
     @property
     def frame_period(self) -> float:

@@ -1,9 +1,11 @@
 """How the runner reaches the stage axes: in-process (`direct`) or over CANopen to mock drives.
 
 Both give the runner the same four calls per drive cycle: `command` each StageCommand, `cycle()`
-(-> EncoderSamples of that cycle), and on a fault `quick_stop(reason)`. The world always steps the
-physical axes; with CANopen the mock drives (canopen LocalNodes on the same python-can bus) command
-them from the RPDOs and answer with TPDOs, so the controller sees real CANopen traffic.
+(-> EncoderSamples of that cycle), and on a fault `quick_stop(reason)`. With CANopen the mock drives
+(canopen LocalNodes on the python-can bus) command the axes from the RPDOs and answer with TPDOs, so
+the controller sees real CANopen traffic. The mock drives share this process (the world steps the
+physical axes), or, with `mock_process`, run in their own process like separate hardware (they step
+the axes; the world reads them back, see drivers/mock/process.py).
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from typing import Callable, Optional
 from needle.drivers.can import BusConfig, StageBus, StageBusConfig
 from needle.drivers.can.config import AxisConfig
 from needle.drivers.mock import MockRig
+from needle.drivers.mock.process import MockRigProcess
 from needle.drivers.types import AXES, AxisStatus, EncoderSample
 from needle.events import Event, Fault, Severity
 
@@ -70,7 +73,7 @@ class DirectStages:
         pass
 
 
-def stage_bus_config(interface: str, channel: str, cycle: float, limits, simulated: bool = True) -> StageBusConfig:
+def stage_bus_config(bus: BusConfig, cycle: float, limits, simulated: bool = True) -> StageBusConfig:
     """The master's configuration for the four axes, soft limits from the control layer's limits.
     On the sim clock the master may wait longer for a cycle's TPDOs (wall time does not count there;
     a loaded machine must not look like a dropped frame)."""
@@ -79,7 +82,7 @@ def stage_bus_config(interface: str, channel: str, cycle: float, limits, simulat
         limit = getattr(limits, name)
         axes.append(AxisConfig(name=name, node_id=node, soft_limit_min=limit.position_min,
                                soft_limit_max=limit.position_max))
-    return StageBusConfig(bus=BusConfig(interface=interface, channel=channel), axes=tuple(axes),
+    return StageBusConfig(bus=bus, axes=tuple(axes),
                           cycle_period=cycle, pdo_wait=2.0 if simulated else 0.25)
 
 
@@ -89,15 +92,21 @@ class CanStages:
     transport = "canopen"
 
     def __init__(self, world, clock, config: StageBusConfig, mocks: tuple[str, ...],
-                 on_event: Optional[Callable[[Event], None]] = None):
+                 on_event: Optional[Callable[[Event], None]] = None, mock_process: bool = False):
         self.world = world
         self.clock = clock
         self.config = config
-        self.bus = StageBus(config, clock, on_event=on_event)
         self.stopped = False
         mocked = tuple(a for a in config.axes if a.name in mocks)
-        self.rig = MockRig(config.bus, {a.name: world.axes[a.name] for a in mocked}, mocked,
-                           simulated=bool(getattr(clock, "is_simulated", False)), steps_axes=False) if mocked else None
+        self.rig = None
+        if mocked and mock_process:
+            # the drives move their own copies of the axes; the world follows them through shared memory
+            self.rig = MockRigProcess(config.bus, world.axes, mocked)
+            world.axes.update(self.rig.mirrors)
+        elif mocked:
+            self.rig = MockRig(config.bus, {a.name: world.axes[a.name] for a in mocked}, mocked,
+                               simulated=bool(getattr(clock, "is_simulated", False)), steps_axes=False)
+        self.bus = StageBus(config, clock, on_event=on_event)
 
     def start(self) -> None:
         if self.rig is not None:

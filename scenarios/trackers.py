@@ -63,15 +63,27 @@ class TruthTracker:
 def build_tracker(section, world, imaging: ImagingModel, seed: int):
     if section.kind == "simulated":
         return TruthTracker(section.simulated, imaging, world, seed)
-    if section.kind == "ncc":
-        from needle.perception.baselines.ncc import NCCTracker
-        return ImageTracker(NCCTracker(), "ncc")
+    return build_image_tracker(section)
+
+
+def image_tracker_checkpoint(section):
+    """The learned tracker's checkpoint (the shipped model unless the scenario names one); a missing
+    file is the user's error, found before anything starts."""
     from needle.perception.shipped import default_checkpoint
-    from needle.perception.tracker import Tracker, TrackerConfig
 
     path = section.checkpoint or default_checkpoint()
     if not path.is_file():
         raise UserError(f"tracker checkpoint {path} not found (train one with 'needle train', or set "
                         "[tracker] checkpoint in the scenario)")
+    return path
+
+
+def build_image_tracker(section) -> ImageTracker:
+    """A tracker that needs only the images (no world): what a tracker process can build on its own."""
+    if section.kind == "ncc":
+        from needle.perception.baselines.ncc import NCCTracker
+        return ImageTracker(NCCTracker(), "ncc")
+    from needle.perception.tracker import Tracker, TrackerConfig
+
     config = TrackerConfig(threads=section.threads) if section.threads else None
-    return ImageTracker(Tracker.from_checkpoint(path, config), "mambaxctrack")
+    return ImageTracker(Tracker.from_checkpoint(image_tracker_checkpoint(section), config), "mambaxctrack")

@@ -10,3 +10,33 @@ def quick_dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("quick_dataset")
     export_dataset(quick_preset(seed=0), root, seed=0, show_progress=False)
     return root
+
+
+_multicast_ports = iter(range(20))
+
+
+@pytest.fixture(scope="session")
+def multicast_available() -> bool:
+    """Whether python-can's udp_multicast interface works here (msgpack installed, a multicast route)."""
+    import can
+
+    try:
+        bus = can.Bus(interface="udp_multicast", channel="239.74.163.9", port=43999)
+    except Exception:
+        return False
+    bus.shutdown()
+    return True
+
+
+@pytest.fixture
+def multicast_bus(multicast_available):
+    """A udp_multicast BusConfig no other test or test process shares: on Linux the port separates
+    buses, the multicast group alone does not. Skips where udp_multicast is unavailable."""
+    import os
+
+    from needle.drivers.can import BusConfig
+
+    if not multicast_available:
+        pytest.skip("python-can udp_multicast unavailable here")
+    return BusConfig(interface="udp_multicast", channel="239.74.163.9",
+                     port=44000 + (os.getpid() % 500) * 20 + next(_multicast_ports) % 20)

@@ -21,6 +21,17 @@ class BusConfig(StrictModel):
     interface: str = Field("virtual", description="python-can interface name: virtual, socketcan, pcan, ...")
     channel: str = Field("needle-can0", description="python-can channel: a virtual bus name, can0, vcan0, ...")
     bitrate: int = Field(1_000_000, gt=0, description="bit/s (ignored by virtual and socketcan)")
+    port: Optional[int] = Field(None, ge=1, le=65535,
+                                description="udp_multicast: UDP port (default 43113). On Linux every socket on a "
+                                            "port hears every group joined there: runs side by side need "
+                                            "different ports, not only different groups")
+
+    def connect_kwargs(self) -> dict:
+        """Keyword arguments for canopen's Network.connect / python-can's Bus."""
+        kwargs = {"interface": self.interface, "channel": self.channel, "bitrate": self.bitrate}
+        if self.port is not None:
+            kwargs["port"] = self.port
+        return kwargs
 
 
 class AxisConfig(StrictModel):

@@ -11,7 +11,7 @@ import threading
 
 import can
 
-EMCY_BASE, HEARTBEAT_BASE, SDO_RESPONSE_BASE = 0x80, 0x700, 0x580
+EMCY_BASE, HEARTBEAT_BASE, SDO_RESPONSE_BASE, SDO_REQUEST_BASE = 0x80, 0x700, 0x580, 0x600
 MASTER_SENT = {0x000, 0x080}          # NMT and SYNC (sent by masters; another master's are not ours)
 
 
@@ -19,6 +19,7 @@ class FrameScreen(can.Listener):
     def __init__(self):
         self.expected: dict[int, tuple[int, ...]] = {}   # COB-ID -> allowed lengths
         self.names: dict[int, str] = {}
+        self._own: set[int] = set()
         self._pending: dict[tuple[int, int], int] = {}
         self._reported: set[tuple[int, int]] = set()
         self._lock = threading.Lock()
@@ -31,13 +32,18 @@ class FrameScreen(can.Listener):
         self.expected[HEARTBEAT_BASE + node_id], self.names[HEARTBEAT_BASE + node_id] = (1,), f"heartbeat of '{axis}'"
         self.expected[SDO_RESPONSE_BASE + node_id], self.names[SDO_RESPONSE_BASE + node_id] = (8,), f"SDO response of '{axis}'"
 
+    def own(self, cob_ids) -> None:
+        """COB-IDs this master sends (RPDOs, SDO requests): interfaces that loop every frame back to
+        its sender (python-can's udp_multicast) hand them to us too; they are ours, not foreign."""
+        self._own.update(cob_ids)
+
     def on_message_received(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame or not self.expected:
             return
         allowed = self.expected.get(msg.arbitration_id)
         if allowed is not None and msg.dlc in allowed:
             return
-        if allowed is None and msg.arbitration_id in MASTER_SENT:
+        if allowed is None and (msg.arbitration_id in MASTER_SENT or msg.arbitration_id in self._own):
             return
         with self._lock:
             key = (msg.arbitration_id, msg.dlc)

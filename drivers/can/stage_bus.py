@@ -29,7 +29,7 @@ from needle.drivers.can.axis import Cia402Axis
 from needle.drivers.can.clock import WallClock, is_simulated
 from needle.drivers.can.config import StageBusConfig
 from needle.drivers.can.errors import DriveError, MotionRefused
-from needle.drivers.can.frame_screen import FrameScreen
+from needle.drivers.can.frame_screen import SDO_REQUEST_BASE, FrameScreen
 from needle.drivers.can.watchdog import HeartbeatWatchdog
 from needle.drivers.types import EncoderSample
 from needle.events import Event, Fault, Severity
@@ -53,7 +53,7 @@ class StageBus:
         self.network.listeners.append(self.screen)
         bus = self.config.bus
         try:
-            self.network.connect(interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
+            self.network.connect(**bus.connect_kwargs())
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DriveError(f"CAN bus {bus.interface}:{bus.channel}: cannot open ({exc})") from None
         self.axes: dict[str, Cia402Axis] = {}
@@ -66,6 +66,7 @@ class StageBus:
         self._counter = 0
         self._sync_times: dict[int, float] = {}
         self.started = False
+        self.closing = False
         self.cycles = 0
         self.first_fault_time: Optional[float] = None
         self.stopped_time: Optional[float] = None
@@ -87,6 +88,8 @@ class StageBus:
             tpdos = {pdo.cob_id: sum(var.length for var in pdo.map) // 8
                      for pdo in axis.node.tpdo.map.values() if pdo.enabled}
             self.screen.expect(axis.config.node_id, axis.name, tpdos)
+            self.screen.own([pdo.cob_id for pdo in axis.node.rpdo.map.values() if pdo.enabled]
+                            + [SDO_REQUEST_BASE + axis.config.node_id])
         for axis in self.axes.values():
             axis.node.nmt.state = "OPERATIONAL"
         self.started = True
@@ -95,6 +98,7 @@ class StageBus:
 
     def close(self) -> None:
         self.watchdog.stop_thread()
+        self.closing = True       # the drives now leave OPERATIONAL because we told them to: no fault
         try:
             if self.started:
                 for axis in self.axes.values():
@@ -301,7 +305,7 @@ class StageBus:
         self.watchdog.beat(axis.config.node_id)
         if nmt_state == NMT_OPERATIONAL:
             axis.seen_operational = True
-        elif axis.seen_operational and axis.fault_latched is None:  # e.g. the drive rebooted
+        elif axis.seen_operational and axis.fault_latched is None and not self.closing:  # e.g. a reboot
             self._raise_fault(axis, "NMT_STATE", f"axis '{axis.name}': drive left OPERATIONAL "
                               f"(NMT state {nmt_state})", {"nmt_state": nmt_state}, self.clock.now())
 

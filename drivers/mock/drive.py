@@ -26,6 +26,7 @@ from needle.drivers.sim.axis import StageAxis
 
 STILL_VELOCITY = 5e-5   # m/s: a stop ramp is over when the axis is this slow
 SERVO_PERIOD = 0.001    # s: the drive's internal position loop rate (sim clock sub-steps)
+MAX_SYNC_AGE = 0.02     # s: a SYNC older than this is latched as if this old (a stalled mock, not a real edge)
 RAMP_MARGIN = 0.9       # stop ramps use at most this fraction of the axis' acceleration limit
 
 
@@ -42,6 +43,7 @@ class MockDrive:
         self._pending: dict[tuple[int, int], bytes] = {}
         self._last_cw = 0
         self._counter = 0
+        self._sync_age = 0.0
         self._offset_counts = 0           # homing re-reference: counts = scaled position + offset
         self._ferr_time = 0.0
         self._ramp: Optional[list[float]] = None   # [position, velocity] of a stop / profile ramp
@@ -145,9 +147,12 @@ class MockDrive:
             self._note("clear " + ",".join(k.value for k in kinds))
 
     # --- the SYNC ----------------------------------------------------------------------------------
-    def on_sync(self, counter: int) -> None:
+    def on_sync(self, counter: int, sync_age: float = 0.0) -> None:
+        """`sync_age`: wall clock, how long ago the SYNC was sent. A real drive latches its encoder at
+        the SYNC edge; a mock that gets to the SYNC late reports where the axis was at that edge."""
         with self.lock:
             self._counter = counter
+            self._sync_age = min(max(0.0, sync_age), MAX_SYNC_AGE)
             operational = self.node.nmt.state == "OPERATIONAL" and self._pdo_ready
             if operational:
                 self._apply_rpdos()
@@ -351,7 +356,8 @@ class MockDrive:
         if self._frozen is not None:
             position, velocity = self._frozen
         else:
-            position, velocity = self._position_counts(), self._velocity_counts()
+            latched = self.axis.velocity * self._sync_age
+            position, velocity = self._position_counts() - self.config.to_counts(latched), self._velocity_counts()
         if MockFault.ENCODER_JUMP in self.faults:
             position += self.config.to_counts(ENCODER_JUMP_M)
         self._store(ds.STATUSWORD, self._statusword())

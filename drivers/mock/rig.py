@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Iterable, Mapping
+from typing import Callable, Iterable, Mapping
 
 import canopen
 
@@ -18,12 +18,15 @@ SYNC_COB_ID = 0x80
 
 class MockRig:
     def __init__(self, bus: BusConfig, axes: Mapping[str, StageAxis], configs: Iterable[AxisConfig],
-                 simulated: bool = True, steps_axes: bool = True, servo_period: float = 0.002):
+                 simulated: bool = True, steps_axes: bool = True, servo_period: float = 0.002,
+                 after_step: Callable[[], None] | None = None):
         """`axes`: the StageAxis behind each drive, by axis name (e.g. `world.axes`).
-        `steps_axes=False` when the world steps its own axes (the drive then only commands them)."""
+        `steps_axes=False` when the world steps its own axes (the drive then only commands them).
+        `after_step`: called after every servo step of the wall-clock servo thread (publishes the axes)."""
         self.bus_config = bus
         self.simulated = simulated
         self.servo_period = servo_period
+        self.after_step = after_step
         self.drives: dict[str, MockDrive] = {}
         for config in configs:
             if config.name not in axes:
@@ -43,7 +46,7 @@ class MockRig:
 
     def start(self) -> "MockRig":
         b = self.bus_config
-        self.network.connect(interface=b.interface, channel=b.channel, bitrate=b.bitrate)
+        self.network.connect(**b.connect_kwargs())
         for drive in self.drives.values():
             drive.attach(self.network)
         self.network.subscribe(SYNC_COB_ID, self._on_sync)
@@ -57,8 +60,11 @@ class MockRig:
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         counter = data[0] if len(data) else 0
+        # wall clock: python-can stamps frames with time.time() where they are sent or received; the
+        # age lets each drive latch its encoder at the SYNC edge (sim clock: delivery is instantaneous)
+        age = 0.0 if self.simulated or not timestamp else time.time() - timestamp
         for drive in self.drives.values():
-            drive.on_sync(counter)
+            drive.on_sync(counter, sync_age=age)
 
     def _servo_loop(self) -> None:
         last = time.monotonic()
@@ -72,6 +78,8 @@ class MockRig:
                     drive.step(h)
                     left -= h
                 drive.t = now
+            if self.after_step is not None:
+                self.after_step()
 
     def close(self) -> None:
         self._stop.set()

@@ -1,0 +1,65 @@
+"""Mock drives in their own process over udp_multicast: the master drives them on the wall clock, the
+world follows their axes through shared memory, injected faults reach the master, bad set-ups are refused."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from needle.drivers.can import BusConfig, StageBus, StageBusConfig, WallClock
+from needle.drivers.can.errors import DriveError
+from needle.drivers.mock.process import MockRigProcess
+from needle.drivers.sim.world import World
+
+def test_master_drives_mock_drive_process_and_world_follows(multicast_bus):
+    world = World(seed=3)
+    config = StageBusConfig(bus=multicast_bus)
+    rig = MockRigProcess(config.bus, world.axes, config.axes)
+    world.axes.update(rig.mirrors)
+    rig.start()
+    clock = WallClock()
+    bus = StageBus(config, clock)
+    try:
+        bus.start()
+        bus.enable()
+        start = world.axes["needle"].position
+        t0 = clock.now()
+        samples = None
+        while clock.now() - t0 < 1.0:
+            t = clock.now() - t0
+            bus.set_target("needle", start + 0.005 * t, 0.005)
+            samples = bus.cycle()
+            time.sleep(config.cycle_period)
+        moved = world.axes["needle"].position - start
+        assert 0.003 < moved < 0.0065, f"the needle axis moved {moved * 1e3:.2f} mm in 1 s at 5 mm/s"
+        assert samples["needle"].position == pytest.approx(world.axes["needle"].position, abs=5e-4)
+        world.step(0.1)                     # the world reads the drives' axes; it does not step them itself
+        assert world.axes["needle"].position - start == pytest.approx(moved, abs=1e-3)
+        with pytest.raises(DriveError, match="over CANopen"):
+            world.axes["needle"].command(0.0)
+
+        rig.drives["probe_x"].inject("heartbeat_stop")
+        deadline = time.monotonic() + 3.0
+        while not bus.faulted and time.monotonic() < deadline:
+            bus.cycle()
+            time.sleep(config.cycle_period)
+        assert bus.faulted
+        assert any(f.code == "HEARTBEAT_LOST" for f in bus.faults())
+    finally:
+        bus.close()
+        rig.close()
+
+
+def test_mock_process_refuses_an_in_process_bus():
+    world = World(seed=0)
+    config = StageBusConfig(bus=BusConfig(interface="virtual", channel="x"))
+    with pytest.raises(DriveError, match="crosses processes"):
+        MockRigProcess(config.bus, world.axes, config.axes)
+
+
+def test_mock_process_reports_a_bad_request(multicast_bus):
+    world = World(seed=0)
+    config = StageBusConfig(bus=multicast_bus)
+    with MockRigProcess(config.bus, world.axes, config.axes) as rig:
+        with pytest.raises(DriveError, match="inject"):
+            rig.drives["needle"].inject("no_such_fault")

@@ -1,0 +1,136 @@
+"""Real-time runs: the tracker off the control thread (thread or process) loses no observation, the
+dry run over CANopen to a mock drive process completes and reports its deadlines, bad set-ups are refused."""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from needle.cli import main
+from needle.drivers.can import WallClock
+from needle.drivers.types import Frame
+from needle.errors import ConfigError, UserError
+from needle.geometry import ImageGeometry
+from needle.perception.types import TipObservation
+from needle.scenarios.background_tracker import BackgroundTracker, TrackerProcess
+from needle.scenarios.schema import TrackerSection, load_scenario
+
+
+
+@dataclass(frozen=True)
+class FakeFrame:
+    t_acquired: float
+    index: int
+
+
+class EchoTracker:
+    name = "echo"
+
+    def init(self, frame, box):
+        pass
+
+    def recentre(self, box):
+        pass
+
+    def observe(self, frame):
+        return TipObservation(t_acquired=frame.t_acquired, box=(float(frame.index), 0.0, 4.0, 4.0),
+                              confidence=1.0, latency=0.0)
+
+
+def _wait_done(tracker, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while tracker.busy() and time.monotonic() < deadline:
+        time.sleep(0.001)
+
+
+def test_an_observation_finished_before_the_next_submit_is_not_lost():
+    clock = WallClock()
+    tracker = BackgroundTracker(EchoTracker(), clock)
+    try:
+        assert tracker.submit(FakeFrame(clock.now(), 1))
+        _wait_done(tracker)
+        assert tracker.submit(FakeFrame(clock.now(), 2))    # frame 1 finished but was not polled yet
+        first = tracker.poll()
+        assert first is not None and first.frame.index == 1 and first.observation.box[0] == 1.0
+        _wait_done(tracker)
+        second = tracker.poll()
+        assert second is not None and second.frame.index == 2
+        assert tracker.poll() is None and tracker.skipped == 0
+    finally:
+        tracker.close()
+
+
+def test_tracker_process_tracks_frames_and_refuses_a_missing_checkpoint(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        TrackerProcess(TrackerSection(kind="mambaxctrack", checkpoint=tmp_path / "none.pt"), WallClock())
+    clock = WallClock()
+    tracker = TrackerProcess(TrackerSection(kind="ncc"), clock)
+    try:
+        assert tracker.name == "ncc"
+        rng = np.random.default_rng(0)
+        image = (rng.random((120, 160)) * 60).astype(np.uint8)
+        image[50:56, 70:76] = 255
+        geometry = ImageGeometry(160, 120, 1e-4, 1e-4)
+        frame = Frame(image=image, t_acquired=clock.now(), geometry=geometry, index=0)
+        tracker.init(frame, (68.0, 48.0, 10.0, 10.0))
+        shifted = np.roll(image, 3, axis=1)
+        assert tracker.submit(Frame(image=shifted, t_acquired=clock.now(), geometry=geometry, index=1))
+        _wait_done(tracker, timeout=30.0)
+        finished = tracker.poll()
+        assert finished is not None and finished.compute_s > 0 and finished.observation.latency > 0
+        assert finished.observation.box[0] == pytest.approx(71.0, abs=1.5)
+    finally:
+        tracker.close()
+
+
+def test_realtime_dry_run_over_canopen_to_a_mock_drive_process(tmp_path, multicast_bus):
+    bus = multicast_bus
+    text = f"""
+name = "realtime-short"
+seed = 3
+[world]
+medium = "phantom"
+case = "in_plane_moving"
+insertion_angle_deg = 30.0
+[insertion]
+speed = 0.002
+target_depth = 0.03
+start_delay = 0.3
+[tracker]
+kind = "ncc"
+[clock]
+mode = "realtime"
+cycles_per_frame = 2
+duration = 8.0
+[drives]
+transport = "canopen"
+interface = "udp_multicast"
+channel = "{bus.channel}"
+port = {bus.port}
+mock_process = true
+"""
+    path = tmp_path / "realtime.toml"
+    path.write_text(text)
+    out = tmp_path / "run"
+    assert main(["run", str(path), "--out", str(out), "--json", "--no-video"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["clock"], metrics["transport"], metrics["tracker"]) == ("realtime", "canopen", "ncc")
+    assert metrics["frames"] > 60
+    # observations came back from the tracker process (the NCC tracker keeps up with 30 frames/s)
+    assert metrics["compute_s"]["tracker"]["count"] > 0.5 * metrics["frames"]
+    lateness = metrics["deadline_lateness_s"]["drive_cycle"]
+    assert lateness["count"] > 100 and metrics["deadline_misses"]["drive_cycle"] <= lateness["count"]
+    assert (out / "log.mcap").stat().st_size > 0 and (out / "report.png").stat().st_size > 0
+
+
+def test_mock_process_needs_a_cross_process_bus_and_the_wall_clock(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[clock]\nmode = "realtime"\n[drives]\ntransport = "canopen"\nmock_process = true\n')
+    with pytest.raises(ConfigError, match="udp_multicast"):
+        load_scenario(path)
+    path.write_text('[drives]\ntransport = "canopen"\ninterface = "udp_multicast"\nmock_process = true\n')
+    with pytest.raises(ConfigError, match="realtime"):
+        load_scenario(path)
