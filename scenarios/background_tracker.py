@@ -18,6 +18,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Optional
 
+import numpy as np
+
 from needle.errors import UserError
 
 START_TIMEOUT_S = 120.0      # spawn + imports + model load + numba compile on a slow, busy machine
@@ -126,17 +128,23 @@ class BackgroundTracker(_OneFrameInFlight):
 
 class TrackerProcess(_OneFrameInFlight):
     """An image tracker (MambaXCTrack, NCC) built and run in a spawned process from its scenario section.
-    Frames go over a pipe (a 492 x 856 frame is 0.4 MB: ~1 ms), observations come back."""
 
-    def __init__(self, section, clock):
+    Images of `frame_shape` travel through shared memory and only a small message goes over the pipe:
+    a 0.4 MB frame written into a pipe blocks until the other side reads it, and a tracker process that
+    is descheduled for a moment must never hold up the drive cycles."""
+
+    def __init__(self, section, clock, frame_shape: Optional[tuple[int, int]] = None):
         super().__init__(clock)
         from needle.scenarios.trackers import image_tracker_checkpoint
 
         if section.kind != "ncc":
             image_tracker_checkpoint(section)        # a missing checkpoint is refused here, in one line
         context = multiprocessing.get_context("spawn")   # fork would copy torch's thread pools and locks
+        self._shape = tuple(frame_shape) if frame_shape else None
+        self._images = context.Array("B", int(np.prod(self._shape)), lock=False) if self._shape else None
         self._conn, child = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child, section), name="needle-tracker", daemon=True)
+        self._process = context.Process(target=_serve, args=(child, section, self._shape, self._images),
+                                        name="needle-tracker", daemon=True)
         self._process.start()
         child.close()
         self._reply: Optional[tuple] = None
@@ -148,9 +156,13 @@ class TrackerProcess(_OneFrameInFlight):
         self._receive(START_TIMEOUT_S, "init")
 
     def _start(self, frame, box) -> None:
+        # the previous frame's reply is in, and the tracker copies a frame out on receipt: the buffer is free
         self._reply = None
+        image = np.asarray(frame.image)
+        if self._shape is not None and image.shape == self._shape and image.dtype == np.uint8:
+            np.frombuffer(self._images, dtype=np.uint8).reshape(self._shape)[...] = image
+            frame = replace(frame, image=None)
         self._conn.send(("observe", frame, box))
-
     def _done(self) -> bool:
         if self._reply is None and self._conn.poll():
             self._reply = self._receive(0.0, "observe")
@@ -194,8 +206,9 @@ def _observe(tracker, frame, box) -> tuple[object, float]:
     return observation, time.perf_counter() - started
 
 
-def _serve(conn, section) -> None:
-    """The tracker process: build the tracker, then answer init / observe until 'close' or the pipe ends."""
+def _serve(conn, section, shape, images) -> None:
+    """The tracker process: build the tracker, then answer init / observe until 'close' or the pipe ends.
+    An observe message without an image means: the image is in the shared buffer."""
     import traceback
 
     from needle.scenarios.trackers import build_image_tracker
@@ -222,7 +235,10 @@ def _serve(conn, section) -> None:
                 tracker.init(message[1], message[2])
                 conn.send(("ok",))
             elif message[0] == "observe":
-                conn.send(("observation", *_observe(tracker, message[1], message[2])))
+                frame = message[1]
+                if frame.image is None:
+                    frame = replace(frame, image=np.frombuffer(images, dtype=np.uint8).reshape(shape).copy())
+                conn.send(("observation", *_observe(tracker, frame, message[2])))
         except Exception:
             conn.send(("error", traceback.format_exc(limit=3), False))
 

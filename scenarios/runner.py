@@ -15,6 +15,7 @@ layer and check that it decides the same. Ground truth (`truth/*`) is logged for
 """
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -43,6 +44,7 @@ from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
 from needle.scenarios.trackers import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
+ENCODER_TIMEOUT_CYCLES = 3   # drive cycles an encoder sample may age before the safety layer faults
 STEP_OVERRUN_PERIODS = 2.0   # real time: a control step (estimate + MPC + checks) longer than this many frame periods faults
 
 
@@ -67,6 +69,9 @@ def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
     data["supervisor"]["hold_time"] = scenario.insertion.hold if scenario.insertion.retract else None
     data["mpc"]["dt"] = scenario.frame_period
     data["trajectory"]["cycle"] = scenario.drive_cycle
+    # an encoder sample is stale after a few drive cycles, not after a fixed time: at a slow drive rate
+    # the latest sample is a whole cycle old by design (at least the configured limit)
+    data["safety"]["encoder_timeout"] = max(config.safety.encoder_timeout, ENCODER_TIMEOUT_CYCLES * scenario.drive_cycle)
     if scenario.world.case == "in_plane_static":
         data["mpc"]["weights"]["lateral"] = 0.0      # the paper's static case: the probe stays put laterally
     return validate(ControlConfig, data, source=f"scenario {scenario.name} [control]")
@@ -138,7 +143,7 @@ class ClosedLoopRun:
 
         if section.kind == "simulated":      # reads the world's ground truth: stays in this process
             return BackgroundTracker(build_tracker(section, self.world, self.imaging, self.scenario.seed), self.clock)
-        return TrackerProcess(section, self.clock)
+        return TrackerProcess(section, self.clock, frame_shape=(self.geometry.height_px, self.geometry.width_px))
 
     def _on_event(self, event: Event) -> None:
         self.recorder.event(event)
@@ -172,6 +177,12 @@ class ClosedLoopRun:
         cycles = scenario.clock.cycles_per_frame
         dt = scenario.drive_cycle
         end_reason = "duration"
+        if self.realtime:
+            # what was built (world, tracker process, configs) lives for the whole run: keep it out of the
+            # collector's full passes, which take ~40 ms, and collect now, before the drives' heartbeats
+            # are supervised (a long pass holds the interpreter lock the CAN receive thread needs)
+            gc.collect()
+            gc.freeze()
         try:
             self.stages.start()
             self._drive_cycle(commands=(), dt=0.0)            # first encoder samples
@@ -234,6 +245,7 @@ class ClosedLoopRun:
             self.stages.quick_stop("operator interrupt")
             raise
         finally:
+            gc.unfreeze()
             self.stages.close()
             self.source.close()
             if self.realtime:
