@@ -93,7 +93,7 @@ def main(args: argparse.Namespace) -> int:
     payload = to_json(results, {"data": str(args.data), "split": split or "all", "sequences": len(sequences)})
     write_json(out / "metrics.json", payload)
     plot_curves(results, out)
-    tables = all_tables(results)
+    tables = all_tables(results, ablation=args.ablation is not None)
     (out / "tables.txt").write_text(tables + "\n")
     if args.json:
         emit_json({name: t["overall"] | {"fps": t["fps"]} for name, t in payload["trackers"].items()})

@@ -104,8 +104,47 @@ def table_invisible(results: dict[str, TrackerResult]) -> str:
     return "Tip-invisible frames (absence.label = 1)\n" + _table(header, rows)
 
 
-def all_tables(results: dict[str, TrackerResult]) -> str:
-    return "\n\n".join([table_one(results), table_two(results), table_invisible(results)])
+VARIANT_TITLES = {"baseline": "Baseline: MambaXCTrack", "v1": "v1: w/ CIS [z, m, x_i]",
+                  "v2": "v2: w/o CIS, simply cat [m, z, x]", "v3": "v3: w/o SSMX-Corr, w/ ConvX-Corr",
+                  "v4": "v4: w/o m", "v5": "v5: w/ m, but raw motion", "v6": "v6: w/ m, T=120",
+                  "v7": "v7: w/ m, T=30"}
+
+
+def table_three(results: dict[str, TrackerResult]) -> str:
+    """Paper Table III layout: per medium and mean, AUC / P_norm / P, each with its change against the
+    'baseline' row (trackers named baseline, v1 .. v7, e.g. by `needle eval --ablation`)."""
+    media = sorted({m for r in results.values() for m in r.per_medium})
+    header = ["Method"] + [f"{m} {k}" if k == "AUC" else k for m in media + ["Mean"] for k in ("AUC", "Pn", "P")]
+    base = results.get("baseline")
+
+    def cells(scores, reference):
+        out = []
+        for key in ("auc", "norm_precision", "precision"):
+            value = getattr(scores, key) if scores else None
+            text = _pct(value)
+            ref = getattr(reference, key) if reference else None
+            if value is not None and ref is not None and np.isfinite(value) and np.isfinite(ref) and scores is not reference:
+                text += f" ({100 * (value - ref):+.1f})"
+            out.append(text)
+        return out
+
+    rows = []
+    for name in sorted(results, key=lambda n: (n != "baseline", n)):
+        result = results[name]
+        row = [VARIANT_TITLES.get(name, name)]
+        for medium in media:
+            row += cells(result.per_medium.get(medium), base.per_medium.get(medium) if base else None)
+        row += cells(result.overall, base.overall if base else None)
+        rows.append(row)
+    return ("Table III: ablation, AUC / P_norm / P (%) per medium and overall (change against the baseline)\n"
+            + _table(header, rows))
+
+
+def all_tables(results: dict[str, TrackerResult], ablation: bool = False) -> str:
+    tables = [table_one(results), table_two(results), table_invisible(results)]
+    if ablation:
+        tables.insert(0, table_three(results))
+    return "\n\n".join(tables)
 
 
 def plot_curves(results: dict[str, TrackerResult], out_dir: Path) -> list[Path]:

@@ -50,6 +50,17 @@ def test_train_then_eval_loss_goes_down(quick_dataset, tmp_path, capsys):
     scores = json.loads(capsys.readouterr().out)
     assert set(scores) == {"tiny", "ncc"} and scores["tiny"]["frames"] > 0
 
+    # the ablation table: every checkpoint of a folder, named by variant, against the baseline row
+    ablation = tmp_path / "ablation"
+    ablation.mkdir()
+    for name in ("baseline", "v2"):
+        (ablation / f"{name}.pt").write_bytes((out / "model.pt").read_bytes())
+    assert main(["eval", "--data", str(quick_dataset), "--ablation", str(ablation), "--max-sequences", "1",
+                 "--out", str(tmp_path / "eval-ablation")]) == 0
+    tables = (tmp_path / "eval-ablation" / "tables.txt").read_text()
+    assert "Table III" in tables and "Baseline: MambaXCTrack" in tables and "v2: w/o CIS" in tables
+    assert "(+0.0)" in tables          # same weights: no change against the baseline
+
     # resume continues from the saved epoch instead of starting again
     assert main(["train", "--data", str(quick_dataset), "--out", str(out), "--config", str(tiny_config(tmp_path, 5)),
                  "--resume", str(out / "last.pt"), "--quiet", "--seed", "1"]) == 0
