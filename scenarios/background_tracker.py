@@ -11,7 +11,6 @@ Two ways to run it, with the same calls (`init`, `recentre`, `submit`, `busy`, `
 """
 from __future__ import annotations
 
-import multiprocessing
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -20,6 +19,7 @@ from typing import Optional
 
 import numpy as np
 
+from needle.child_process import SPAWN, ChildProcess, error_reply
 from needle.errors import UserError
 
 START_TIMEOUT_S = 120.0      # spawn + imports + model load + numba compile on a slow, busy machine
@@ -139,21 +139,16 @@ class TrackerProcess(_OneFrameInFlight):
 
         if section.kind != "ncc":
             image_tracker_checkpoint(section)        # a missing checkpoint is refused here, in one line
-        context = multiprocessing.get_context("spawn")   # fork would copy torch's thread pools and locks
         self._shape = tuple(frame_shape) if frame_shape else None
-        self._images = context.Array("B", int(np.prod(self._shape)), lock=False) if self._shape else None
-        self._conn, child = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child, section, self._shape, self._images),
-                                        name="needle-tracker", daemon=True)
-        self._process.start()
-        child.close()
+        self._images = SPAWN.Array("B", int(np.prod(self._shape)), lock=False) if self._shape else None
+        self._child = ChildProcess(_serve, (section, self._shape, self._images), "tracker process",
+                                   TrackerFailed, user_failure=UserError)
+        self._child.start()
         self._reply: Optional[tuple] = None
-        reply = self._receive(START_TIMEOUT_S, "start")
-        self.name = reply[1]
+        self.name = self._child.receive(START_TIMEOUT_S, "start")[1]
 
     def init(self, frame, box) -> None:
-        self._conn.send(("init", frame, box))
-        self._receive(START_TIMEOUT_S, "init")
+        self._child.request("init", frame, box, timeout=START_TIMEOUT_S)
 
     def _start(self, frame, box) -> None:
         # the previous frame's reply is in, and the tracker copies a frame out on receipt: the buffer is free
@@ -162,10 +157,11 @@ class TrackerProcess(_OneFrameInFlight):
         if self._shape is not None and image.shape == self._shape and image.dtype == np.uint8:
             np.frombuffer(self._images, dtype=np.uint8).reshape(self._shape)[...] = image
             frame = replace(frame, image=None)
-        self._conn.send(("observe", frame, box))
+        self._child.send("observe", frame, box)
+
     def _done(self) -> bool:
-        if self._reply is None and self._conn.poll():
-            self._reply = self._receive(0.0, "observe")
+        if self._reply is None and self._child.has_reply():
+            self._reply = self._child.receive(0.0, "observe")
         return self._reply is not None
 
     def _result(self) -> tuple[object, float]:
@@ -173,29 +169,8 @@ class TrackerProcess(_OneFrameInFlight):
         self._reply = None
         return observation, compute
 
-    def _receive(self, timeout: float, what: str) -> tuple:
-        if not self._conn.poll(timeout):
-            raise TrackerFailed(f"tracker process: no answer to '{what}' within {timeout:.0f} s")
-        try:
-            reply = self._conn.recv()
-        except (EOFError, OSError):
-            raise TrackerFailed(f"tracker process ended (exit code {self._process.exitcode}) during '{what}'") from None
-        if reply[0] == "error":
-            if reply[2]:
-                raise UserError(reply[1])
-            raise TrackerFailed(f"tracker process, '{what}': {reply[1]}")
-        return reply
-
     def close(self) -> None:
-        try:
-            self._conn.send(("close",))
-        except (OSError, ValueError):
-            pass
-        self._process.join(timeout=5.0)
-        if self._process.is_alive():
-            self._process.kill()
-            self._process.join(timeout=5.0)
-        self._conn.close()
+        self._child.close()
 
 
 def _observe(tracker, frame, box) -> tuple[object, float]:
@@ -218,10 +193,10 @@ def _serve(conn, section, shape, images) -> None:
         tracker = build_image_tracker(section)
         conn.send(("ready", tracker.name))
     except UserError as exc:
-        conn.send(("error", str(exc), True))
+        conn.send(error_reply(str(exc), user_error=True))
         return
     except Exception:
-        conn.send(("error", traceback.format_exc(limit=3), False))
+        conn.send(error_reply(traceback.format_exc(limit=3)))
         return
     while True:
         try:
@@ -240,7 +215,7 @@ def _serve(conn, section, shape, images) -> None:
                     frame = replace(frame, image=np.frombuffer(images, dtype=np.uint8).reshape(shape).copy())
                 conn.send(("observation", *_observe(tracker, frame, message[2])))
         except Exception:
-            conn.send(("error", traceback.format_exc(limit=3), False))
+            conn.send(error_reply(traceback.format_exc(limit=3)))
 
 
 def _tracker_thread_setup(niceness: int) -> None:

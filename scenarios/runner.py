@@ -40,6 +40,7 @@ from needle.scenarios.frame_check import FrameCheck
 from needle.scenarios.injections import InjectionPlan
 from needle.scenarios.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
+from needle.scenarios.background_tracker import TrackerFailed
 from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
 from needle.scenarios.trackers import build_tracker
 
@@ -111,6 +112,7 @@ class ClosedLoopRun:
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
         self.tracker = self._tracker()
+        self._tracker_failed = False
         # which drive cycle of the frame period acquires the image and which one plans: on the sim clock
         # both come after the last cycle; in real time the frame's work is spread over the first two
         # cycles (rendering and planning ~3 ms each), so that no 11 ms cycle carries all of it
@@ -139,7 +141,7 @@ class ClosedLoopRun:
         section = self.scenario.tracker
         if not self.realtime:
             return build_tracker(section, self.world, self.imaging, self.scenario.seed)
-        from needle.scenarios.background_tracker import BackgroundTracker, TrackerProcess
+        from needle.scenarios.background_tracker import BackgroundTracker, TrackerProcess   # real time only
 
         if section.kind == "simulated":      # reads the world's ground truth: stays in this process
             return BackgroundTracker(build_tracker(section, self.world, self.imaging, self.scenario.seed), self.clock)
@@ -306,13 +308,25 @@ class ClosedLoopRun:
         self._deliver(self.clock.now())
 
     def _collect_observation(self) -> None:
-        finished = self.tracker.poll()
+        if self._tracker_failed:
+            return
+        try:
+            finished = self.tracker.poll()
+        except (TrackerFailed, OSError) as exc:
+            self._tracker_failure(exc)
+            return
         if finished is None:
             return
         observation = self.injections.filter_observation(self, finished.observation, finished.frame)
         self.recorder.timing("tracker", finished.compute_s)
         self.pending.append(observation)
         self._latest_observation = observation
+
+    def _tracker_failure(self, error: Exception) -> None:
+        """The real-time tracker raised or its process ended: no more frames go to it, and the run stops."""
+        self._tracker_failed = True
+        self._on_event(Fault(self.clock.now(), "scenarios.tracker", "TRACKER_FAILED", str(error),
+                             reaction="quick stop of every axis"))
 
     def _wait_for(self, deadline: float) -> float:
         """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted)."""
@@ -326,8 +340,12 @@ class ClosedLoopRun:
 
     def _track(self, frame):
         if self.realtime:
-            # the tracker works on its own thread; its observation is collected by a later drive cycle
-            self.tracker.submit(frame)
+            # the tracker works off this thread; its observation is collected by a later drive cycle
+            if not self._tracker_failed:
+                try:
+                    self.tracker.submit(frame)
+                except (TrackerFailed, OSError) as exc:
+                    self._tracker_failure(exc)
             return self._latest_observation
         started = time.perf_counter()
         observation = self.injections.filter_observation(self, self.tracker.observe(frame), frame)

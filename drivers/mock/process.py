@@ -13,9 +13,9 @@ steps; the axes move only on CANopen commands).
 """
 from __future__ import annotations
 
-import multiprocessing
 from typing import Iterable, Mapping
 
+from needle.child_process import SPAWN, ChildProcess, error_reply
 from needle.drivers.can.config import AxisConfig, BusConfig
 from needle.drivers.can.errors import DriveError
 from needle.drivers.sim.axis import AxisState, StageAxis
@@ -93,48 +93,25 @@ class MockRigProcess:
                              f"(udp_multicast, or socketcan on vcan0 / can0); '{bus.interface}' reaches only "
                              "its own process")
         self.configs = tuple(configs)
-        context = multiprocessing.get_context("spawn")      # fork would copy the parent's CAN threads
-        self._shared = context.Array("d", FIELDS * len(self.configs), lock=False)
+        self._shared = SPAWN.Array("d", FIELDS * len(self.configs), lock=False)
         axes = {c.name: axes[c.name] for c in self.configs}
         for index, c in enumerate(self.configs):
             _publish_axis(self._shared, index, axes[c.name])
         self.mirrors = {c.name: MirroredAxis(axes[c.name], self._shared, i) for i, c in enumerate(self.configs)}
         self.drives = {c.name: RemoteDrive(self, c.name) for c in self.configs}
-        self._conn, self._child = context.Pipe()
-        self._process = context.Process(target=_serve, name="needle-mock-drives", daemon=True,
-                                        args=(self._child, bus, axes, self.configs, self._shared, servo_period))
+        self._child = ChildProcess(_serve, (bus, axes, self.configs, self._shared, servo_period),
+                                   "mock drive process", DriveError)
 
     def start(self) -> "MockRigProcess":
-        self._process.start()
-        self._child.close()
-        self._wait("start", START_TIMEOUT_S)
+        self._child.start()
+        self._child.receive(START_TIMEOUT_S, "start")
         return self
 
     def _request(self, *message) -> None:
-        self._conn.send(message)
-        self._wait(message[0], 10.0)
-
-    def _wait(self, what: str, timeout: float) -> None:
-        if not self._conn.poll(timeout):
-            raise DriveError(f"mock drive process: no answer to '{what}' within {timeout:.0f} s")
-        try:
-            reply = self._conn.recv()
-        except (EOFError, OSError):
-            raise DriveError(f"mock drive process ended (exit code {self._process.exitcode}) during '{what}'") from None
-        if reply[0] == "error":
-            raise DriveError(f"mock drive process, '{what}': {reply[1]}")
+        self._child.request(*message)
 
     def close(self) -> None:
-        if self._process.is_alive():
-            try:
-                self._request("close")
-            except (DriveError, OSError):
-                pass
-            self._process.join(timeout=5.0)
-            if self._process.is_alive():
-                self._process.kill()
-                self._process.join(timeout=5.0)
-        self._conn.close()
+        self._child.close()
 
     def __enter__(self):
         return self.start()
@@ -165,7 +142,7 @@ def _serve(conn, bus: BusConfig, axes: dict, configs: tuple, shared, servo_perio
         rig = MockRig(bus, axes, configs, simulated=False, steps_axes=True, servo_period=servo_period,
                       after_step=publish).start()
     except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn.send(error_reply(f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ok",))
     try:
@@ -176,7 +153,6 @@ def _serve(conn, bus: BusConfig, axes: dict, configs: tuple, shared, servo_perio
                 return          # the controller is gone: the drives stop with the process
             try:
                 if message[0] == "close":
-                    conn.send(("ok",))
                     return
                 if message[0] == "inject":
                     rig.drives[message[1]].inject(message[2], cycles=message[3], side=message[4])
@@ -184,6 +160,6 @@ def _serve(conn, bus: BusConfig, axes: dict, configs: tuple, shared, servo_perio
                     rig.drives[message[1]].clear(message[2])
                 conn.send(("ok",))
             except Exception:
-                conn.send(("error", traceback.format_exc(limit=2)))
+                conn.send(error_reply(traceback.format_exc(limit=2)))
     finally:
         rig.close()

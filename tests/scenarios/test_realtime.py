@@ -147,3 +147,27 @@ def test_timer_bench_reports_each_rate(capsys):
     assert set(figures) == {"30 Hz", "60 Hz", "90 Hz"}
     assert figures["60 Hz"]["cycles"] == 120
     assert 0 <= figures["60 Hz"]["median_ms"] <= figures["60 Hz"]["max_ms"]
+
+
+def test_a_tracker_process_that_dies_stops_the_run_with_a_fault(tmp_path):
+    from needle.scenarios.runner import ClosedLoopRun
+
+    scenario = load_scenario(None).model_copy(deep=True)
+    scenario = scenario.model_validate({**scenario.model_dump(mode="python"),
+                                        "tracker": {"kind": "ncc"},
+                                        "clock": {"mode": "realtime", "cycles_per_frame": 1, "duration": 15.0},
+                                        "injections": [], "output": {"video": False}})
+    out = tmp_path / "run"
+    out.mkdir()
+    killed = []
+
+    def progress(state):
+        if state["t"] > 2.0 and not killed:
+            run.tracker._child.process.kill()
+            killed.append(state["t"])
+
+    run = ClosedLoopRun(scenario, out, progress=progress)
+    result = run.run()
+    assert killed and result.end_reason.startswith("stopped")
+    failed = [f for f in result.metrics["faults"] if f["code"] == "TRACKER_FAILED"]
+    assert failed and "ended" in failed[0]["message"] and failed[0]["t"] < killed[0] + 1.0

@@ -1,0 +1,72 @@
+"""A helper process spoken to over one pipe, for the parts of a real-time run that must not share the
+control process's interpreter lock (the tracker, the mock drives).
+
+Spawned, never forked: a fork would copy the parent's CAN receive threads, torch's thread pools and
+their locks. Messages are tuples; every reply is a tuple whose first item is a tag, and a failure in
+the child is `("error", text, is_user_error)`.
+"""
+from __future__ import annotations
+
+import multiprocessing
+from typing import Callable
+
+SPAWN = multiprocessing.get_context("spawn")     # also for shared memory handed to a child
+
+
+def error_reply(text: str, user_error: bool = False) -> tuple:
+    return ("error", text, user_error)
+
+
+class ChildProcess:
+    def __init__(self, target: Callable, args: tuple, name: str, failure: type[Exception],
+                 user_failure: type[Exception] | None = None):
+        """`target(conn, *args)` runs in the child. `failure`: raised here for a child that fails, ends
+        or does not answer; `user_failure` for errors the child marks as the user's (e.g. a bad file)."""
+        self.name = name
+        self.failure = failure
+        self.user_failure = user_failure or failure
+        self._conn, self._child_conn = SPAWN.Pipe()
+        self.process = SPAWN.Process(target=target, args=(self._child_conn, *args), name=name, daemon=True)
+
+    def start(self) -> None:
+        self.process.start()
+        self._child_conn.close()
+
+    def send(self, *message) -> None:
+        try:
+            self._conn.send(message)
+        except (OSError, ValueError):
+            raise self.failure(f"{self.name} ended (exit code {self.process.exitcode}) before '{message[0]}'") from None
+
+    def has_reply(self) -> bool:
+        return self._conn.poll()
+
+    def receive(self, timeout: float, what: str) -> tuple:
+        if not self._conn.poll(timeout):
+            raise self.failure(f"{self.name}: no answer to '{what}' within {timeout:.0f} s")
+        try:
+            reply = self._conn.recv()
+        except (EOFError, OSError):
+            raise self.failure(f"{self.name} ended (exit code {self.process.exitcode}) during '{what}'") from None
+        if reply[0] == "error":
+            if reply[2]:
+                raise self.user_failure(reply[1])
+            raise self.failure(f"{self.name}, '{what}': {reply[1]}")
+        return reply
+
+    def request(self, *message, timeout: float = 10.0) -> tuple:
+        self.send(*message)
+        return self.receive(timeout, message[0])
+
+    def close(self) -> None:
+        """Ask the child to stop ('close'), then make sure it has."""
+        if self.process.is_alive():
+            try:
+                self._conn.send(("close",))
+            except (OSError, ValueError):
+                pass
+            self.process.join(timeout=5.0)
+            if self.process.is_alive():
+                self.process.kill()
+                self.process.join(timeout=5.0)
+        self._conn.close()
