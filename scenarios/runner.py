@@ -36,11 +36,11 @@ from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault, Severity
 from needle.geometry import box_around
+from needle.scenarios.background_tracker import BackgroundTracker, TrackerFailed, TrackerProcess
 from needle.scenarios.frame_check import FrameCheck
 from needle.scenarios.injections import InjectionPlan
 from needle.scenarios.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
-from needle.scenarios.background_tracker import TrackerFailed
 from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
 from needle.scenarios.trackers import build_tracker
 
@@ -141,8 +141,6 @@ class ClosedLoopRun:
         section = self.scenario.tracker
         if not self.realtime:
             return build_tracker(section, self.world, self.imaging, self.scenario.seed)
-        from needle.scenarios.background_tracker import BackgroundTracker, TrackerProcess   # real time only
-
         if section.kind == "simulated":      # reads the world's ground truth: stays in this process
             return BackgroundTracker(build_tracker(section, self.world, self.imaging, self.scenario.seed), self.clock)
         return TrackerProcess(section, self.clock, frame_shape=(self.geometry.height_px, self.geometry.width_px))
@@ -247,7 +245,8 @@ class ClosedLoopRun:
             self.stages.quick_stop("operator interrupt")
             raise
         finally:
-            gc.unfreeze()
+            if self.realtime:
+                gc.unfreeze()
             self.stages.close()
             self.source.close()
             if self.realtime:

@@ -63,3 +63,20 @@ def test_mock_process_reports_a_bad_request(multicast_bus):
     with MockRigProcess(config.bus, world.axes, config.axes) as rig:
         with pytest.raises(DriveError, match="inject"):
             rig.drives["needle"].inject("no_such_fault")
+
+
+def test_a_late_mock_drive_latches_its_encoder_at_the_sync_edge():
+    """A wall-clock mock that gets to a SYNC 5 ms late reports where the axis was when the SYNC went
+    out (the master stamps the sample with that time), not where it is now."""
+    from needle.drivers.can import cia402 as ds
+    from needle.drivers.can.config import AxisConfig
+    from needle.drivers.mock.drive import MAX_SYNC_AGE, MockDrive
+    from needle.drivers.sim.axis import StageAxis
+
+    axis = StageAxis("needle")
+    axis.state.position, axis.state.velocity = 0.010, 0.002
+    drive = MockDrive(AxisConfig(name="needle", node_id=1), axis, simulated=False)
+    for age, expected in ((0.0, 0.010), (0.005, 0.010 - 0.002 * 0.005), (1.0, 0.010 - 0.002 * MAX_SYNC_AGE)):
+        drive._sync_age = min(age, MAX_SYNC_AGE)
+        drive._send_tpdos(1)
+        assert drive._param(ds.POSITION_ACTUAL) == drive.config.to_counts(expected)
