@@ -164,6 +164,7 @@ def run_metrics(recorder, end_reason: str) -> dict:
         "compute_s": {name: _stats(values) for name, values in recorder.timings.items()},
         "deadline_misses": {"frame": frame_misses, **recorder.deadline_misses},
         "deadline_lateness_s": {name: _stats(values) for name, values in recorder.lateness.items()},
+        "deadline_missed_at_s": {name: times[:20] for name, times in recorder.missed_at.items()},
         "clock": scenario.clock.mode,
         "transport": scenario.drives.transport,
         "tracker": scenario.tracker.kind,

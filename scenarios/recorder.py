@@ -44,6 +44,7 @@ class RunRecorder:
         self.timings: dict[str, list[float]] = {"tracker": [], "plan": [], "mpc": [], "cycle": []}
         self.deadline_misses: dict[str, int] = {"drive_cycle": 0, "frame": 0}
         self.lateness: dict[str, list[float]] = {}      # real time: s each deadline was missed by (0: met)
+        self.missed_at: dict[str, list[float]] = {}     # real time: run time of each missed deadline
         self.observations: list[dict] = []
         self._video = None
         self._storage_error: Exception | None = None
@@ -90,11 +91,12 @@ class RunRecorder:
     def cycle_time(self, seconds: float) -> None:
         self.timings["cycle"].append(float(seconds))
 
-    def deadline(self, what: str, slack: float) -> None:
-        """One real-time deadline: `slack` s to spare (negative: missed by that much)."""
+    def deadline(self, what: str, slack: float, t: float) -> None:
+        """One real-time deadline at run time `t`: `slack` s to spare (negative: missed by that much)."""
         self.lateness.setdefault(what, []).append(max(0.0, -float(slack)))
         if slack < 0:
             self.deadline_misses[what] = self.deadline_misses.get(what, 0) + 1
+            self.missed_at.setdefault(what, []).append(float(t))
 
     def flush(self) -> None:
         self._guarded(self.log.flush)

@@ -329,8 +329,9 @@ class ClosedLoopRun:
 
     def _wait_for(self, deadline: float) -> float:
         """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted)."""
-        remaining = deadline - self.clock.now()
-        self.recorder.deadline("drive_cycle", remaining)
+        now = self.clock.now()
+        remaining = deadline - now
+        self.recorder.deadline("drive_cycle", remaining, now)
         if remaining <= 0:
             return 0.0
         started = time.perf_counter()
