@@ -8,7 +8,10 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test bench clean-venv
+.PHONY: setup run test bench baselines ablation clean-venv
+
+DATA ?= data/paper
+VARIANTS ?= baseline v1 v2 v3 v4 v5 v6 v7
 
 setup: $(STAMP)
 
@@ -27,6 +30,25 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/needle bench $(ARGS)
+
+# The v3 (ConvX-Corr) and v4 (no motion) baselines with the shipped model's budget (about 1 h each on
+# 2 CPU cores), copied next to the shipped model where `needle eval` picks them up.
+baselines: $(STAMP)
+	$(BIN)/needle train --data $(DATA) --out runs/train-v3 --config lite --variant v3 --seed 0
+	$(BIN)/needle train --data $(DATA) --out runs/train-v4 --config lite --variant v4 --seed 0
+	cp runs/train-v3/model.pt perception/checkpoints/lite_v3.pt
+	cp runs/train-v4/model.pt perception/checkpoints/lite_v4.pt
+
+# Table III: every variant with the one shared budget of perception/training/ablation.toml, then
+# `needle eval --ablation` on the first 10 s of each test video.
+ablation: $(STAMP)
+	mkdir -p runs/ablation-checkpoints
+	for v in $(VARIANTS); do \
+	  $(BIN)/needle train --data $(DATA) --out runs/ablation/$$v --config perception/training/ablation.toml \
+	    --variant $$v --seed 0 --quiet && cp runs/ablation/$$v/model.pt runs/ablation-checkpoints/$$v.pt || exit 1; \
+	done
+	$(BIN)/needle synth --preset paper --split test --frame-step 1 --max-frames 300 --out data/paper_test_300
+	$(BIN)/needle eval --data data/paper_test_300 --ablation runs/ablation-checkpoints --out results/ablation
 
 clean-venv:
 	rm -rf $(VENV)
