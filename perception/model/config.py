@@ -67,9 +67,6 @@ class ModelConfig(StrictModel):
             raise ValueError(f"template feature size {hz} must be even (unfold stride is H_z / 2)")
         if hx < hz or (hx - hz) % (hz // 2):
             raise ValueError(f"search feature size {hx} must be >= {hz} and ({hx} - {hz}) a multiple of {hz // 2}")
-        if self.motion_length % self.motion_token_stride:
-            raise ValueError(f"motion_length={self.motion_length} must be a multiple of "
-                             f"motion_token_stride={self.motion_token_stride}")
         if self.backbone == "resnet50" and stride not in (8, 16):
             raise ValueError("resnet50 backbone supports stride 8 (after layer2) or 16 (after layer3)")
         return self
@@ -97,7 +94,8 @@ class ModelConfig(StrictModel):
 
     @property
     def motion_tokens(self) -> int:
-        return 0 if self.motion == "none" else self.motion_length // self.motion_token_stride
+        # a T that is not a multiple of the stride gets its oldest token padded (e.g. lite v7: T = 30, stride 4)
+        return 0 if self.motion == "none" else -(-self.motion_length // self.motion_token_stride)
 
     @property
     def directions(self) -> int:

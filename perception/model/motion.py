@@ -6,7 +6,7 @@ top-left corner; `descriptor()` gives the T x 2 array the model reads, oldest fi
   "absolute" (ablation v5): raw (cx_t, cy_t) px, padded with the oldest known corner,
   "none" (v4): an empty (0, 2) array.
 No resampling in time: one entry per processed frame, as the paper keeps "the original motion step".
-`MotionEmbedding` maps (B, T, 2) to T' = T / motion_token_stride tokens of width C.
+`MotionEmbedding` maps (B, T, 2) to T' = ceil(T / motion_token_stride) tokens of width C.
 """
 from __future__ import annotations
 
@@ -73,11 +73,17 @@ class MotionEmbedding(nn.Module):
         self.scale = config.absolute_scale_px if config.motion == "absolute" else config.motion_scale_px
         self.stride = config.motion_token_stride
         self.tokens = config.motion_tokens
+        self.absolute = config.motion == "absolute"
         self.embed = nn.Linear(2 * self.stride, config.dim)
         self.position = nn.Parameter(torch.zeros(self.tokens, config.dim))
         nn.init.trunc_normal_(self.position, std=0.02)
 
     def forward(self, motion: torch.Tensor) -> torch.Tensor:
         batch = motion.shape[0]
+        missing = self.tokens * self.stride - motion.shape[1]
+        if missing:
+            # pad the oldest end as the queue pads a short history: no motion, or the oldest corner
+            oldest = motion[:, :1] if self.absolute else torch.zeros_like(motion[:, :1])
+            motion = torch.cat([oldest.expand(-1, missing, -1), motion], dim=1)
         grouped = (motion / self.scale).reshape(batch, self.tokens, 2 * self.stride)
         return self.embed(grouped) + self.position

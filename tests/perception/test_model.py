@@ -186,11 +186,25 @@ def test_motion_variants_raw_and_queue_lengths():
         assert model.heads[0].corr.orders.shape[1] == length // 2 + 2 * config.template_feat ** 2
 
 
+def test_every_variant_of_the_lite_preset_builds_and_a_short_history_is_padded_at_the_oldest_end():
+    from needle.perception.model.config import VARIANTS
+    from needle.perception.model.motion import MotionEmbedding
+
+    for variant in VARIANTS:
+        build_model(preset("lite", variant))
+        preset("paper", variant)
+    config = preset("lite", "v7")            # T = 30, 4 displacements per token: 8 tokens, the oldest padded
+    assert config.motion_tokens == 8
+    embed = MotionEmbedding(config).eval()
+    motion = torch.randn(1, 30, 2)
+    padded = torch.cat([torch.zeros(1, 2, 2), motion], dim=1).reshape(1, 8, 8) / embed.scale
+    with torch.no_grad():
+        assert torch.allclose(embed(motion), embed.embed(padded) + embed.position)
+
+
 def test_bad_configs_are_config_errors():
     with pytest.raises(ConfigError, match="template feature size"):
         preset("lite", search_size=64, template_size=24)
-    with pytest.raises(ConfigError, match="motion_length"):
-        preset("lite", motion_length=61)
     with pytest.raises(ConfigError, match="unknown"):
         preset("huge")
     with pytest.raises(ConfigError, match="unknown"):
