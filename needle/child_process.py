@@ -17,6 +17,27 @@ def error_reply(text: str, user_error: bool = False) -> tuple:
     return ("error", text, user_error)
 
 
+def serve(conn, handlers: dict[str, Callable[..., tuple]]) -> None:
+    """The child's side: answer each request `(tag, *args)` with `handlers[tag](*args)` until 'close'
+    or until the parent is gone; a handler that raises answers with the error and its traceback."""
+    import traceback
+
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message[0] == "close":
+            return
+        try:
+            handler = handlers.get(message[0])
+            if handler is None:
+                raise ValueError(f"unknown request '{message[0]}' (known: {', '.join(handlers)})")
+            conn.send(handler(*message[1:]))
+        except Exception:
+            conn.send(error_reply(traceback.format_exc(limit=3)))
+
+
 class ChildProcess:
     def __init__(self, target: Callable, args: tuple, name: str, failure: type[Exception],
                  user_failure: type[Exception] | None = None):

@@ -19,7 +19,7 @@ from typing import Optional
 
 import numpy as np
 
-from needle.child_process import SPAWN, ChildProcess, error_reply
+from needle.child_process import SPAWN, ChildProcess, error_reply, serve
 from needle.errors import UserError
 
 START_TIMEOUT_S = 120.0      # spawn + imports + model load + numba compile on a slow, busy machine
@@ -198,24 +198,17 @@ def _serve(conn, section, shape, images) -> None:
     except Exception:
         conn.send(error_reply(traceback.format_exc(limit=3)))
         return
-    while True:
-        try:
-            message = conn.recv()
-        except (EOFError, OSError):
-            return       # the control process is gone
-        try:
-            if message[0] == "close":
-                return
-            if message[0] == "init":
-                tracker.init(message[1], message[2])
-                conn.send(("ok",))
-            elif message[0] == "observe":
-                frame = message[1]
-                if frame.image is None:
-                    frame = replace(frame, image=np.frombuffer(images, dtype=np.uint8).reshape(shape).copy())
-                conn.send(("observation", *_observe(tracker, frame, message[2])))
-        except Exception:
-            conn.send(error_reply(traceback.format_exc(limit=3)))
+
+    def init(frame, box) -> tuple:
+        tracker.init(frame, box)
+        return ("ok",)
+
+    def observe(frame, box) -> tuple:
+        if frame.image is None:
+            frame = replace(frame, image=np.frombuffer(images, dtype=np.uint8).reshape(shape).copy())
+        return ("observation", *_observe(tracker, frame, box))
+
+    serve(conn, {"init": init, "observe": observe})
 
 
 def _tracker_thread_setup(niceness: int) -> None:

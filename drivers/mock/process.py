@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Iterable, Mapping
 
-from needle.child_process import SPAWN, ChildProcess, error_reply
+from needle.child_process import SPAWN, ChildProcess, error_reply, serve
 from needle.drivers.can.config import AxisConfig, BusConfig
 from needle.drivers.can.errors import DriveError
 from needle.drivers.sim.axis import AxisState, StageAxis
@@ -127,9 +127,7 @@ def _publish_axis(shared, index: int, axis: StageAxis) -> None:
 
 
 def _serve(conn, bus: BusConfig, axes: dict, configs: tuple, shared, servo_period: float) -> None:
-    """The drive process: the rig on the wall clock; answers inject / clear / close from the controller."""
-    import traceback
-
+    """The drive process: the rig on the wall clock; answers inject / clear from the controller."""
     from needle.drivers.mock.rig import MockRig
 
     order = [c.name for c in configs]
@@ -137,6 +135,14 @@ def _serve(conn, bus: BusConfig, axes: dict, configs: tuple, shared, servo_perio
     def publish() -> None:
         for index, name in enumerate(order):
             _publish_axis(shared, index, axes[name])
+
+    def inject(name, kind, cycles, side) -> tuple:
+        rig.drives[name].inject(kind, cycles=cycles, side=side)
+        return ("ok",)
+
+    def clear(name, kind) -> tuple:
+        rig.drives[name].clear(kind)
+        return ("ok",)
 
     try:
         rig = MockRig(bus, axes, configs, simulated=False, steps_axes=True, servo_period=servo_period,
@@ -146,20 +152,6 @@ def _serve(conn, bus: BusConfig, axes: dict, configs: tuple, shared, servo_perio
         return
     conn.send(("ok",))
     try:
-        while True:
-            try:
-                message = conn.recv()
-            except (EOFError, OSError):
-                return          # the controller is gone: the drives stop with the process
-            try:
-                if message[0] == "close":
-                    return
-                if message[0] == "inject":
-                    rig.drives[message[1]].inject(message[2], cycles=message[3], side=message[4])
-                elif message[0] == "clear":
-                    rig.drives[message[1]].clear(message[2])
-                conn.send(("ok",))
-            except Exception:
-                conn.send(error_reply(traceback.format_exc(limit=2)))
+        serve(conn, {"inject": inject, "clear": clear})     # until the controller closes or is gone
     finally:
         rig.close()
