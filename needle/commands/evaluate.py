@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from needle.commands.common import add_checkpoint, add_data, add_json, add_out, emit_json, prepare_out
@@ -70,6 +71,8 @@ def tracker_factories(specs: list[str] | None, checkpoint: Path | None, ablation
 def main(args: argparse.Namespace) -> int:
     from needle.perception.datasets.got10k import load_dataset
     from needle.perception.evaluation.report import all_tables, plot_curves, to_json, write_json
+    from needle.perception.evaluation.grouping import resolve_groups
+    from needle.perception.evaluation.predictions import write_predictions
     from needle.perception.evaluation.runner import evaluate
 
     split = args.split
@@ -88,9 +91,15 @@ def main(args: argparse.Namespace) -> int:
         bar.set_description(f"{tracker} {sequence}")
         bar.update(1)
 
-    results = evaluate(factories, sequences, progress)
+    grouping = resolve_groups(sequences)
+    if grouping.note():
+        print(f"needle eval: {grouping.note()}", file=sys.stderr)
+    results = evaluate(factories, sequences, progress, grouping)
     bar.close()
-    payload = to_json(results, {"data": str(args.data), "split": split or "all", "sequences": len(sequences)})
+    predictions = write_predictions(out, results)
+    payload = to_json(results, {"data": str(args.data), "split": split or "all", "sequences": len(sequences),
+                                "grouping": grouping.to_json(),
+                                "predictions": str(predictions.relative_to(out))})
     write_json(out / "metrics.json", payload)
     plot_curves(results, out)
     tables = all_tables(results, ablation=args.ablation is not None)
@@ -99,5 +108,6 @@ def main(args: argparse.Namespace) -> int:
         emit_json({name: t["overall"] | {"fps": t["fps"]} for name, t in payload["trackers"].items()})
     else:
         print(tables)
-        print(f"\nwrote {out / 'metrics.json'}, tables.txt, success.png, precision.png")
+        print(f"\nwrote {out / 'metrics.json'}, tables.txt, success.png, precision.png and the per-frame "
+              f"predictions under {predictions} (GOT-10k results layout)")
     return 0

@@ -32,7 +32,49 @@ FULLRATE_GROUNDTRUTH = "groundtruth_fullrate.txt"
 FULLRATE_ABSENCE = "absence_fullrate.label"
 LIST = "list.txt"
 SPLITS = ("train", "val", "test")
-_RESERVED_META = ("mm_per_px", "fps", "frame_step")
+RESERVED_META = ("mm_per_px", "fps", "frame_step")   # meta.json keys that are not category fields
+
+# The meta.json keys `needle eval` groups sequences by (docs/datasets.md), each with the other spellings
+# it accepts. Keys compare case-insensitively, with '-' and ' ' read as '_'; the canonical key wins.
+GROUP_KEYS: dict[str, tuple[str, ...]] = {
+    "medium": ("medium", "media", "tissue", "tissue_type", "material", "phantom_type"),
+    "case": ("case", "insertion_case", "scenario", "condition"),
+}
+
+
+@dataclass(frozen=True)
+class GroupLabel:
+    """A sequence's label along one grouping dimension: `value` None when meta.json has none;
+    `key` is the meta.json key it was read from; `problem` says why a present key was unusable."""
+
+    value: str | None
+    key: str | None = None
+    problem: str | None = None
+
+
+def _normalised_key(key: str) -> str:
+    return key.strip().lower().replace("-", "_").replace(" ", "_")
+
+
+def group_label(meta: Mapping, dimension: str) -> GroupLabel:
+    """The label of `dimension` ('medium' or 'case') in a meta.json mapping, read from the canonical key
+    or one of its accepted spellings (GROUP_KEYS). A value must be a name (text, number or boolean)."""
+    spellings = GROUP_KEYS[dimension]
+    by_normal = {}
+    for key in meta:
+        by_normal.setdefault(_normalised_key(str(key)), key)
+    for spelling in spellings:
+        key = by_normal.get(spelling)
+        if key is None:
+            continue
+        value = meta[key]
+        if isinstance(value, (str, int, float)):   # bool is an int
+            text = str(value).strip()
+            if text:
+                return GroupLabel(text, key)
+            return GroupLabel(None, key, f"'{key}' is empty")
+        return GroupLabel(None, key, f"'{key}' is a {type(value).__name__}, not a name")
+    return GroupLabel(None)
 
 
 @dataclass(frozen=True)
@@ -69,7 +111,11 @@ class Sequence:
     @property
     def categories(self) -> dict:
         """Free-form category fields of meta.json (preset, case, angle_deg, speed_mm_s, ...)."""
-        return {k: v for k, v in self.meta.items() if k not in _RESERVED_META}
+        return {k: v for k, v in self.meta.items() if k not in RESERVED_META}
+
+    def group(self, dimension: str) -> GroupLabel:
+        """This sequence's 'medium' or 'case' label from meta.json (see `group_label`)."""
+        return group_label(self.meta, dimension)
 
     @property
     def centres(self) -> np.ndarray:

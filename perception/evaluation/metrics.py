@@ -8,11 +8,12 @@
 - tip error in mm (mean, SD): the centre error scaled by the sequence's mm_per_px.
 Values are fractions (0..1); tables print percent. The caller drops the initialisation frame.
 Groups of sequences: AUC, P and P_norm are averaged per sequence, as pysot does (every video weighs
-the same); the tip error's mean and SD pool all frames, as the paper's Table II does.
+the same), or pooled over frames on request; the tip error's mean and SD always pool all frames, as the
+paper's Table II does. Every Scores says which (`aggregation`, also in its summary).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -21,6 +22,8 @@ PRECISION_THRESHOLDS_PX = np.arange(0, 51, dtype=float)       # pysot: 0..50 px,
 NORM_PRECISION_THRESHOLDS = np.arange(0, 51, dtype=float) / 100  # 0..0.5, P_norm read at 0.20
 PRECISION_AT_PX = 20.0
 NORM_PRECISION_AT = 0.20
+FRAMES, SEQUENCES = "frames", "sequences"
+POOLED, SEQUENCE_MEAN = "pooled over frames", "mean over sequences"
 
 
 def _as_boxes(boxes) -> np.ndarray:
@@ -83,12 +86,18 @@ class Scores:
     precision_curve: tuple[float, ...]
     norm_precision_curve: tuple[float, ...]
     tip_errors_mm: np.ndarray | None = None   # per frame, for pooling across sequences
+    # How AUC, P and P_norm were aggregated: FRAMES (pooled over all scored frames) or SEQUENCES (mean
+    # of the per-sequence values, every sequence weighing the same). The tip error always pools frames.
+    aggregation: str = "frames"
+    sequences: int = 1
 
     def summary(self) -> dict:
-        """The headline numbers, without curves (for tables and metrics.json)."""
+        """The headline numbers, without curves (for tables and metrics.json), with how each was aggregated."""
         data = asdict(self)
         for key in ("success_curve", "precision_curve", "norm_precision_curve", "tip_errors_mm"):
             data.pop(key)
+        rates = POOLED if self.aggregation == FRAMES else SEQUENCE_MEAN
+        data["aggregation"] = {"auc": rates, "precision": rates, "norm_precision": rates, "tip_error_mm": POOLED}
         return data
 
 
@@ -135,11 +144,13 @@ def _mean_sd(errors) -> tuple[float | None, float | None]:
 
 def mean_scores(per_sequence: list[Scores], by_frames: bool = False) -> Scores:
     """Aggregate per-sequence scores: pysot-style mean over sequences (every video weighs the same),
-    or, with `by_frames`, weighted by frame count (for subsets that few sequences contain).
-    The tip error always pools all frames. Empty sequences are skipped."""
+    or, with `by_frames`, weighted by frame count, which is exactly the rate pooled over all frames
+    (for subsets that few sequences contain, and to show beside the mean). The tip error always pools
+    all frames. Empty sequences are skipped."""
     scored = [s for s in per_sequence if s.frames > 0]
     if not scored:
-        return score(np.zeros((0, 4)), np.zeros((0, 4)))
+        return replace(score(np.zeros((0, 4)), np.zeros((0, 4))), aggregation=FRAMES if by_frames else SEQUENCES,
+                       sequences=0)
     weights = np.array([s.frames if by_frames else 1 for s in scored], dtype=float)
     weights /= weights.sum()
 
@@ -160,4 +171,6 @@ def mean_scores(per_sequence: list[Scores], by_frames: bool = False) -> Scores:
         precision_curve=tuple(mean([s.precision_curve for s in scored]).tolist()),
         norm_precision_curve=tuple(mean([s.norm_precision_curve for s in scored]).tolist()),
         tip_errors_mm=pooled_mm,
+        aggregation=FRAMES if by_frames else SEQUENCES,
+        sequences=len(scored),
     )

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from needle.perception.evaluation.metrics import IOU_THRESHOLDS, PRECISION_THRESHOLDS_PX, Scores
+from needle.perception.evaluation.predictions import write_text_atomic
 from needle.perception.evaluation.runner import TrackerResult
 
 CASES = ("in_plane_static", "in_plane_moving", "out_of_plane")
@@ -21,6 +22,8 @@ def to_json(results: dict[str, TrackerResult], info: dict) -> dict:
         payload["trackers"][name] = {
             "fps": result.fps,
             "overall": result.overall.summary(),
+            "overall_pooled": result.overall_pooled.summary(),
+            "tip_error_mm_sequence_mean": _sequence_mean_mm(result),
             "invisible": result.invisible.summary(),
             "per_medium": {k: v.summary() for k, v in result.per_medium.items()},
             "per_category": {k: v.summary() for k, v in result.per_category.items()},
@@ -33,8 +36,15 @@ def to_json(results: dict[str, TrackerResult], info: dict) -> dict:
 
 
 def write_json(path: Path, payload: dict) -> None:
-    """Strict JSON: undefined values (e.g. no invisible frames) are written as null, not NaN."""
-    path.write_text(json.dumps(_finite(payload), indent=2, allow_nan=False) + "\n")
+    """Strict JSON: undefined values (e.g. no invisible frames) are written as null, not NaN. Written
+    through a temporary file and a rename, so a reader never sees half a file."""
+    write_text_atomic(path, json.dumps(_finite(payload), indent=2, allow_nan=False) + "\n")
+
+
+def _sequence_mean_mm(result: TrackerResult) -> float | None:
+    """Mean over sequences of each sequence's mean tip error (beside the frame-pooled figure)."""
+    means = [s.tip_error_mm_mean for s in result.per_sequence.values() if s.tip_error_mm_mean is not None]
+    return float(np.mean(means)) if means else None
 
 
 def _finite(value):
@@ -83,7 +93,8 @@ def table_one(results: dict[str, TrackerResult]) -> str:
         o = result.overall
         row += [_pct(o.auc), _pct(o.norm_precision), _pct(o.precision)]
         rows.append(row)
-    return "Table I: success AUC / normalised precision P_norm / precision P (%)\n" + _table(header, rows)
+    return ("Table I: success AUC / normalised precision P_norm / precision P (%), each the mean over "
+            "sequences (every sequence weighs the same)\n" + _table(header, rows))
 
 
 def table_two(results: dict[str, TrackerResult]) -> str:
@@ -94,14 +105,31 @@ def table_two(results: dict[str, TrackerResult]) -> str:
     for name, result in results.items():
         rows.append([name] + [_mm(result.per_medium[m]) if m in result.per_medium else "-" for m in media]
                     + [_mm(result.overall), f"{result.fps:.1f}"])
-    return "Table II: tip error (mm, mean ± SD) and speed\n" + _table(header, rows)
+    return ("Table II: tip error (mm, mean ± SD pooled over all scored frames) and speed (frames/s over all "
+            "tracked frames)\n" + _table(header, rows))
 
 
 def table_invisible(results: dict[str, TrackerResult]) -> str:
     header = ["Method", "frames", "AUC", "Pn", "P", "tip error (mm)"]
     rows = [[name, str(r.invisible.frames), _pct(r.invisible.auc), _pct(r.invisible.norm_precision),
              _pct(r.invisible.precision), _mm(r.invisible)] for name, r in results.items()]
-    return "Tip-invisible frames (absence.label = 1)\n" + _table(header, rows)
+    return "Tip-invisible frames (absence.label = 1), every figure pooled over those frames\n" + _table(header, rows)
+
+
+def table_aggregation(results: dict[str, TrackerResult]) -> str:
+    """The overall figures both ways: the mean over sequences (pysot) and pooled over frames, which
+    differ when sequences differ in length or a few long ones fail."""
+    header = ["Method", "sequences", "frames", "AUC seq-mean", "AUC pooled", "P seq-mean", "P pooled",
+              "mm seq-mean", "mm pooled"]
+    rows = []
+    for name, r in results.items():
+        seq_mm = _sequence_mean_mm(r)
+        rows.append([name, str(r.overall.sequences), str(r.overall.frames), _pct(r.overall.auc),
+                     _pct(r.overall_pooled.auc), _pct(r.overall.precision), _pct(r.overall_pooled.precision),
+                     "-" if seq_mm is None else f"{seq_mm:.2f}",
+                     "-" if r.overall.tip_error_mm_mean is None else f"{r.overall.tip_error_mm_mean:.2f}"])
+    return ("Overall, two ways: mean over sequences (every sequence weighs the same) and pooled over frames "
+            "(every frame weighs the same); AUC, P in %, tip error mean in mm\n" + _table(header, rows))
 
 
 VARIANT_TITLES = {"baseline": "Baseline: MambaXCTrack", "v1": "v1: w/ CIS [z, m, x_i]",
@@ -136,12 +164,13 @@ def table_three(results: dict[str, TrackerResult]) -> str:
             row += cells(result.per_medium.get(medium), base.per_medium.get(medium) if base else None)
         row += cells(result.overall, base.overall if base else None)
         rows.append(row)
-    return ("Table III: ablation, AUC / P_norm / P (%) per medium and overall (change against the baseline)\n"
+    return ("Table III: ablation, AUC / P_norm / P (%) per medium and overall, means over sequences "
+            "(change against the baseline)\n"
             + _table(header, rows))
 
 
 def all_tables(results: dict[str, TrackerResult], ablation: bool = False) -> str:
-    tables = [table_one(results), table_two(results), table_invisible(results)]
+    tables = [table_one(results), table_two(results), table_invisible(results), table_aggregation(results)]
     if ablation:
         tables.insert(0, table_three(results))
     return "\n\n".join(tables)

@@ -11,29 +11,36 @@ import numpy as np
 from needle.drivers.types import Frame
 from needle.geometry import ImageGeometry
 from needle.perception.datasets.got10k import Sequence
+from needle.perception.evaluation.grouping import Grouping, resolve_groups
 from needle.perception.evaluation.metrics import Scores, mean_scores, score
 from needle.perception.types import TipTracker
 
 TrackerFactory = Callable[[], TipTracker]
-UNCATEGORISED = "all"
+INIT_STATUS = "init"
 
 
 @dataclass(frozen=True)
 class SequenceRun:
-    """One tracker's boxes on one sequence. Index 0 is the initialisation frame (given, not scored)."""
+    """One tracker's boxes on one sequence. Index 0 is the initialisation frame (given, not scored).
+    `frame_seconds[0]` is the initialisation's time; `track_seconds` sums the tracked frames only.
+    `raw_confidences` and `statuses` are there when the tracker reports them."""
 
     sequence: str
     categories: dict
     boxes: np.ndarray
     confidences: np.ndarray
     track_seconds: float
+    frame_seconds: np.ndarray | None = None
+    raw_confidences: np.ndarray | None = None
+    statuses: tuple[str, ...] | None = None
 
 
 @dataclass
 class TrackerResult:
     name: str
     runs: list[SequenceRun] = field(default_factory=list)
-    overall: Scores | None = None
+    overall: Scores | None = None            # AUC / P / P_norm: mean over sequences
+    overall_pooled: Scores | None = None     # the same, pooled over frames
     per_sequence: dict[str, Scores] = field(default_factory=dict)
     per_category: dict[str, Scores] = field(default_factory=dict)
     per_medium: dict[str, Scores] = field(default_factory=dict)
@@ -62,27 +69,39 @@ def frames_of(sequence: Sequence) -> Iterable[Frame]:
 
 
 def run_sequence(tracker: TipTracker, sequence: Sequence) -> SequenceRun:
-    boxes = np.zeros((len(sequence), 4))
-    confidences = np.ones(len(sequence))
-    seconds = 0.0
+    n = len(sequence)
+    boxes = np.zeros((n, 4))
+    confidences = np.ones(n)
+    raw = np.full(n, np.nan)
+    statuses = [INIT_STATUS] + [""] * (n - 1)
+    frame_seconds = np.zeros(n)
     for index, frame in enumerate(frames_of(sequence)):
+        start = time.perf_counter()
         if index == 0:
             tracker.init(frame, tuple(sequence.boxes[0]))
+            frame_seconds[0] = time.perf_counter() - start
             boxes[0] = sequence.boxes[0]
             continue
-        start = time.perf_counter()
         observation = tracker.track(frame)
-        seconds += time.perf_counter() - start
+        frame_seconds[index] = time.perf_counter() - start
         boxes[index] = observation.box
         confidences[index] = observation.confidence
-    return SequenceRun(sequence.name, sequence.categories, boxes, confidences, seconds)
+        raw[index] = _optional_float(getattr(observation, "raw_confidence", None))
+        status = getattr(observation, "status", None)
+        statuses[index] = "" if status is None else str(getattr(status, "value", status))
+    return SequenceRun(sequence.name, sequence.categories, boxes, confidences, float(frame_seconds[1:].sum()),
+                       frame_seconds=frame_seconds,
+                       raw_confidences=raw if np.isfinite(raw[1:]).any() else None,
+                       statuses=tuple(statuses) if all(statuses[1:]) and n > 1 else None)
 
 
-def category_of(categories: dict) -> tuple[str, str]:
-    return (str(categories.get("medium", UNCATEGORISED)), str(categories.get("case", UNCATEGORISED)))
+def _optional_float(value) -> float:
+    return float("nan") if value is None else float(value)
 
 
-def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence]) -> TrackerResult:
+def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence],
+               grouping: Grouping | None = None) -> TrackerResult:
+    grouping = grouping or resolve_groups(list(sequences.values()))
     result = TrackerResult(name=name, runs=runs)
     by_category: dict[str, list[Scores]] = {}
     by_medium: dict[str, list[Scores]] = {}
@@ -93,11 +112,12 @@ def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence
         scored[0] = False   # the initialisation frame is not scored
         scores = score(run.boxes, sequence.boxes, sequence.mm_per_px, mask=scored)
         result.per_sequence[run.sequence] = scores
-        medium, case = category_of(run.categories)
+        medium, case = grouping.of(run.sequence)
         by_category.setdefault(f"{medium}/{case}", []).append(scores)
         by_medium.setdefault(medium, []).append(scores)
         invisible.append(score(run.boxes, sequence.boxes, sequence.mm_per_px, mask=scored & sequence.absent))
     result.overall = mean_scores(list(result.per_sequence.values()))
+    result.overall_pooled = mean_scores(list(result.per_sequence.values()), by_frames=True)
     result.per_category = {k: mean_scores(v) for k, v in sorted(by_category.items())}
     result.per_medium = {k: mean_scores(v) for k, v in sorted(by_medium.items())}
     # Few sequences have invisible frames, so that subset pools frames rather than averaging videos.
@@ -106,11 +126,14 @@ def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence
 
 
 def evaluate(trackers: dict[str, TrackerFactory], sequences: list[Sequence],
-             progress: Callable[[str, str], None] | None = None) -> dict[str, TrackerResult]:
-    """Run every tracker on every sequence (same frames for all) and score them."""
+             progress: Callable[[str, str], None] | None = None,
+             grouping: Grouping | None = None) -> dict[str, TrackerResult]:
+    """Run every tracker on every sequence (same frames for all) and score them, grouped by medium and
+    case as `grouping` says (default: read from the sequences' meta.json)."""
     by_name = {s.name: s for s in sequences}
     if len(by_name) != len(sequences):
         raise ValueError("sequence names must be unique")
+    grouping = grouping or resolve_groups(sequences)
     results = {}
     for name, factory in trackers.items():
         runs = []
@@ -118,5 +141,5 @@ def evaluate(trackers: dict[str, TrackerFactory], sequences: list[Sequence],
             if progress:
                 progress(name, sequence.name)
             runs.append(run_sequence(factory(), sequence))
-        results[name] = score_runs(name, runs, by_name)
+        results[name] = score_runs(name, runs, by_name, grouping)
     return results
