@@ -30,7 +30,6 @@ from needle.control.controller import ControlLoop
 from needle.control.model import ImagingModel
 from needle.control.supervisor import Mode, Trigger
 from needle.control.types import TrackingStatus
-from needle.drivers.can import BusConfig
 from needle.drivers.can.clock import SimClock, WallClock
 from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
@@ -132,8 +131,7 @@ class ClosedLoopRun:
         drives = self.scenario.drives
         if drives.transport == "direct":
             return DirectStages(self.world, self.clock, on_event=self._on_event)
-        bus = BusConfig(interface=drives.interface, channel=drives.channel, port=drives.port)
-        config = stage_bus_config(bus, self.scenario.drive_cycle, self.control_config.limits, simulated=not self.realtime)
+        config = stage_bus_config(drives, self.scenario.drive_cycle, self.control_config.limits, simulated=not self.realtime)
         return CanStages(self.world, self.clock, config, drives.mocks, on_event=self._on_event,
                          mock_process=drives.mock_process)
 

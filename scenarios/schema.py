@@ -11,12 +11,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, Optional
 
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from needle.config import StrictModel, load_toml, loads_toml
 from needle.control.config import ControlConfig
 from needle.control.simulated_tracker import SimulatedTrackerConfig
+from needle.drivers.can.config import AxisDriveSection, default_node_id
 from needle.drivers.sim.world import WorldConfig
+from needle.drivers.types import AXES
 from needle.drivers.us_source.config import SourceConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent
@@ -54,6 +56,9 @@ class ClockSection(StrictModel):
     duration: float = Field(120.0, gt=0, le=3600, description="the run ends after this much time at the latest, s")
 
 
+AxisName = Literal["needle", "probe_x", "probe_y", "probe_z"]
+
+
 class DrivesSection(StrictModel):
     transport: Literal["direct", "canopen"] = Field(
         "direct", description="direct: the controller commands the simulated axes in-process; "
@@ -66,6 +71,29 @@ class DrivesSection(StrictModel):
                                    description="axes served by mock drives on the same bus")
     mock_process: bool = Field(False, description="run the mock drives in their own process, like separate "
                                                   "hardware (needs interface = 'udp_multicast' or 'socketcan')")
+    mode: Literal["csp", "pp"] = Field("csp", description="position mode of every axis unless its own table "
+                                                          "says otherwise")
+    configure_pdos: bool = Field(True, description="write the PDO layout to the drives by SDO at start "
+                                                   "(false: use the mapping in each drive's EDS)")
+    velocity_feedforward: bool = Field(True, description="send the setpoint velocity as 0x60B1 where a "
+                                                         "drive has it")
+    axes: dict[AxisName, AxisDriveSection] = Field(
+        default_factory=dict, description="per axis: [drives.axes.<axis>] node_id, eds, counts_per_metre, "
+                                          "invert, homing_method, soft_limit_min/max, mode, ...")
+
+    @field_validator("axes")
+    @classmethod
+    def _drives_consistent(cls, axes: dict, info: ValidationInfo) -> dict:
+        ids = {name: (axes[name].node_id if name in axes else None) or default_node_id(name) for name in AXES}
+        clash = sorted({node for node in ids.values() if list(ids.values()).count(node) > 1})
+        if clash:
+            raise ValueError(f"node id {clash[0]} is used by more than one axis "
+                             f"({', '.join(n for n, i in ids.items() if i == clash[0])}); give each axis its own node_id")
+        for name in info.data.get("mocks", ()):
+            if name in axes and axes[name].eds is not None:
+                raise ValueError(f"axis '{name}' is served by a mock drive (drives.mocks), which has its own EDS; "
+                                 "remove its 'eds' or remove the axis from drives.mocks")
+        return axes
 
 
 InjectionKind = Literal["tip_invisible", "tracker_failure", "tracker_nan", "tracker_off_image",

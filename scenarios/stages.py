@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Callable, Optional
 
 from needle.drivers.can import BusConfig, StageBus, StageBusConfig
-from needle.drivers.can.config import AxisConfig
+from needle.drivers.can.config import AxisDriveSection
 from needle.drivers.mock import MockRig
 from needle.drivers.mock.process import MockRigProcess
 from needle.drivers.types import AXES, AxisStatus, EncoderSample
@@ -73,16 +73,20 @@ class DirectStages:
         pass
 
 
-def stage_bus_config(bus: BusConfig, cycle: float, limits, simulated: bool = True) -> StageBusConfig:
-    """The master's configuration for the four axes, soft limits from the control layer's limits.
-    On the sim clock the master may wait longer for a cycle's TPDOs (wall time does not count there;
-    a loaded machine must not look like a dropped frame)."""
+def stage_bus_config(drives, cycle: float, limits, simulated: bool = True) -> StageBusConfig:
+    """The master's configuration from a scenario's `[drives]` table: the bus, and per axis the drive
+    as `[drives.axes.<axis>]` describes it (node id, EDS, scaling, inversion, homing, limits, mode);
+    soft limits default to the control layer's position limits. On the sim clock the master may wait
+    longer for a cycle's TPDOs (wall time does not count there; a loaded machine must not look like a
+    dropped frame)."""
+    bus = BusConfig(interface=drives.interface, channel=drives.channel, port=drives.port)
     axes = []
-    for node, name in enumerate(AXES, start=1):
+    for name in AXES:
         limit = getattr(limits, name)
-        axes.append(AxisConfig(name=name, node_id=node, soft_limit_min=limit.position_min,
-                               soft_limit_max=limit.position_max))
-    return StageBusConfig(bus=bus, axes=tuple(axes),
+        section = drives.axes.get(name, AxisDriveSection())
+        axes.append(section.axis_config(name, (limit.position_min, limit.position_max)))
+    return StageBusConfig(bus=bus, axes=tuple(axes), mode=drives.mode, configure_pdos=drives.configure_pdos,
+                          velocity_feedforward=drives.velocity_feedforward,
                           cycle_period=cycle, pdo_wait=2.0 if simulated else 0.25)
 
 
@@ -107,6 +111,13 @@ class CanStages:
             self.rig = MockRig(config.bus, {a.name: world.axes[a.name] for a in mocked}, mocked,
                                simulated=bool(getattr(clock, "is_simulated", False)), steps_axes=False)
         self.bus = StageBus(config, clock, on_event=on_event)
+        # sim clock, drives in this process: the runner steps the world; while the master parks the
+        # drives at close, this object does
+        self._world_steps_axes = bool(mocked) and not mock_process and bool(getattr(clock, "is_simulated", False))
+
+    def _step_world(self, samples) -> None:
+        for axis in self.world.axes.values():
+            axis.step(self.config.cycle_period)
 
     def start(self) -> None:
         if self.rig is not None:
@@ -147,7 +158,7 @@ class CanStages:
 
     def close(self) -> None:
         try:
-            self.bus.close()
+            self.bus.close(each_cycle=self._step_world if self._world_steps_axes else None)
         finally:
             if self.rig is not None:
                 self.rig.close()

@@ -9,6 +9,7 @@ Positions cross this module in metres; counts exist only on the wire (`AxisConfi
 """
 from __future__ import annotations
 
+import struct
 import threading
 from dataclasses import dataclass
 from typing import Optional
@@ -16,6 +17,7 @@ from typing import Optional
 import canopen
 
 from needle.drivers.can import cia402 as ds
+from needle.drivers.can import pdo_layout
 from needle.drivers.can.config import DEFAULT_EDS, AxisConfig, StageBusConfig
 from needle.drivers.can.errors import DriveError, MotionRefused
 from needle.drivers.types import AxisStatus, EncoderSample
@@ -41,25 +43,55 @@ class AxisFault:
     data: dict
 
 
+@dataclass(frozen=True)
+class DriveIdentity:
+    """What the drive says it is (0x1000, 0x1018, 0x6502), read at start."""
+
+    device_type: int
+    vendor_id: int
+    product_code: int
+    revision: Optional[int]
+    serial: Optional[int]
+    supported_modes: Optional[int]      # None: the drive has no 0x6502
+
+    def describe(self) -> str:
+        modes = "?" if self.supported_modes is None else " ".join(
+            name for mode, name in ds.MODE_NAMES.items() if self.supported_modes >> ds.MODE_SUPPORT_BIT[mode] & 1)
+        revision = "?" if self.revision is None else f"0x{self.revision:X}"
+        return (f"vendor 0x{self.vendor_id:X}, product 0x{self.product_code:X}, revision {revision}, "
+                f"device type 0x{self.device_type:X}, modes {modes}")
+
+
+SKIPPABLE_SETTINGS = (ds.COMMUNICATION_CYCLE_PERIOD, ds.INTERPOLATION_TIME_PERIOD, ds.FOLLOWING_ERROR_WINDOW,
+                      ds.FOLLOWING_ERROR_TIMEOUT, ds.SOFTWARE_POSITION_LIMIT, ds.PROFILE_DECELERATION,
+                      ds.HOMING_SPEEDS)
+
+
 class Cia402Axis:
     def __init__(self, config: AxisConfig, bus_config: StageBusConfig, network: canopen.Network):
         self.config = config
         self.bus_config = bus_config
         self.name = config.name
-        eds = str(config.eds or DEFAULT_EDS)
-        self.node = canopen.RemoteNode(config.node_id, eds)
+        eds = config.eds or DEFAULT_EDS
+        self.who = f"axis '{self.name}' (node {config.node_id}, {eds.name})"
+        self.node = canopen.RemoteNode(config.node_id, pdo_layout.load_od(eds, config.node_id, self.who))
         self.node.sdo.RESPONSE_TIMEOUT = bus_config.sdo_timeout
         network.add_node(self.node)
+        self.layout: Optional[pdo_layout.PdoLayout] = None
+        self.identity: Optional[DriveIdentity] = None
+        self.skipped: list[int] = []             # settings the drive's EDS has no object for
         self._cond = threading.Condition()
-        self._pending_tpdo2 = False
-        self._partial: tuple[int, int, int] | None = None   # TPDO1 (statusword, position, counter)
-        self._latest: Optional[Feedback] = None             # last complete TPDO1 + TPDO2 pair
+        self._echo = False                       # TPDOs carry the SYNC counter (0x2010)
+        self._sync_counter = 0                   # the last SYNC sent (freshness without the echo)
+        self._assembling: dict[int, int] = {}    # actual values of the SYNC being received
+        self._assembling_counter: Optional[int] = None
+        self._received: set[int] = set()         # TPDO numbers of that SYNC in so far
+        self._latest: Optional[Feedback] = None  # last SYNC whose TPDOs are all in
         self._fresh_counter: Optional[int] = None
-        self._velocity_counts = 0
-        self._ferr_counts = 0
         # commanded side
         self.target_state = ds.SWITCH_ON_DISABLED
-        self.mode = ds.CSP if bus_config.mode == "csp" else ds.PROFILE_POSITION
+        self.cyclic_mode = ds.CSP if (config.mode or bus_config.mode) == "csp" else ds.PROFILE_POSITION
+        self.mode = self.cyclic_mode
         self._target_counts: Optional[int] = None
         self._target_velocity_counts = 0
         self._pp_new_setpoint = False
@@ -68,6 +100,7 @@ class Cia402Axis:
         self.homed = False
         self.quick_stop_latched = False
         self.fault_latched: Optional[str] = None
+        self.parking = False                     # close(): stop, then SWITCH ON DISABLED
         self._fault_reset_phase = 0
         self._reset_grace = 0
         self._last_cw = 0
@@ -79,45 +112,119 @@ class Cia402Axis:
         self.last_sample: Optional[EncoderSample] = None
         self.seen_operational = False   # set by the first OPERATIONAL heartbeat
 
-    # --- configuration over SDO (pre-operational) ------------------------------------------
+    # --- SDO access that names what failed ---------------------------------------------------
+    def _has(self, index: int, subindex: int = 0) -> bool:
+        obj = self.node.object_dictionary.get(index)
+        return obj is not None and (subindex == 0 and not hasattr(obj, "subindices") or
+                                    hasattr(obj, "subindices") and subindex in obj)
+
+    def _sdo(self, index: int, subindex: int = 0):
+        entry = self.node.sdo[index]
+        return entry[subindex] if hasattr(self.node.object_dictionary[index], "subindices") else entry
+
+    def _read(self, index: int, subindex: int = 0, required: bool = True) -> Optional[int]:
+        if not self._has(index, subindex):
+            if required:
+                raise DriveError(f"{self.who}: the EDS has no 0x{index:04X}:{subindex}, which every CANopen "
+                                 "device must have")
+            return None
+        try:
+            return self._sdo(index, subindex).raw
+        except canopen.SdoAbortedError as exc:
+            if required:
+                raise DriveError(f"{self.who}: reading 0x{index:04X}:{subindex} was refused ({exc})") from None
+            return None
+        except canopen.SdoCommunicationError as exc:
+            raise DriveError(f"{self.who}: no SDO answer reading 0x{index:04X}:{subindex} ({exc}); is the "
+                             "drive powered, on this bus and at this node id?") from None
+
+    def _write(self, index: int, value: int, subindex: int = 0) -> None:
+        if not self._has(index, subindex):
+            if index in SKIPPABLE_SETTINGS:
+                self.skipped.append(index)
+                return
+            raise DriveError(f"{self.who}: the EDS has no 0x{index:04X}:{subindex}, which the master must set")
+        try:
+            self._sdo(index, subindex).raw = value
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+            raise DriveError(f"{self.who}: writing {value} to 0x{index:04X}:{subindex} failed ({exc})") from None
+        except (ValueError, OverflowError, struct.error) as exc:
+            raise DriveError(f"{self.who}: {value} does not fit 0x{index:04X}:{subindex} ({exc}); check the "
+                             "axis' scaling (counts_per_metre) and limits") from None
+
+    # --- start: identity, then configuration over SDO (pre-operational) ----------------------
+    def read_identity(self) -> DriveIdentity:
+        cfg = self.config
+        identity = DriveIdentity(device_type=self._read(ds.DEVICE_TYPE), vendor_id=self._read(ds.IDENTITY, 1),
+                                 product_code=self._read(ds.IDENTITY, 2, required=False) or 0,
+                                 revision=self._read(ds.IDENTITY, 3, required=False),
+                                 serial=self._read(ds.IDENTITY, 4, required=False),
+                                 supported_modes=self._read(ds.SUPPORTED_DRIVE_MODES, required=False))
+        if identity.device_type & 0xFFFF != ds.CIA402_PROFILE:
+            raise DriveError(f"{self.who}: device type 0x{identity.device_type:X} is not a CiA 402 drive "
+                             f"(profile {identity.device_type & 0xFFFF}, expected 402)")
+        for key, expected, actual in (("vendor_id", cfg.vendor_id, identity.vendor_id),
+                                      ("product_code", cfg.product_code, identity.product_code)):
+            if expected is not None and expected != actual:
+                raise DriveError(f"{self.who}: {key} is 0x{actual:X}, the configuration expects 0x{expected:X} "
+                                 "(wrong drive at this node id?)")
+        modes = identity.supported_modes
+        if modes is not None and not modes >> ds.MODE_SUPPORT_BIT[self.cyclic_mode] & 1:
+            raise DriveError(f"{self.who}: the drive does not support {ds.MODE_NAMES[self.cyclic_mode]} "
+                             f"(0x6502 = 0x{modes:X}); set this axis' mode to one it supports")
+        self.identity = identity
+        return identity
+
     def configure(self) -> None:
         cfg, bus = self.config, self.bus_config
-        sdo = self.node.sdo
         cpm = cfg.counts_per_metre
+        od = self.node.object_dictionary
+        self._write(ds.HEARTBEAT_PRODUCER_TIME, int(round(bus.heartbeat_period * 1000)))
+        self._write(ds.COMMUNICATION_CYCLE_PERIOD, int(round(bus.cycle_period * 1e6)))
+        self._write(ds.INTERPOLATION_TIME_PERIOD, int(round(bus.cycle_period * 1000)), 1)
+        self._write(ds.INTERPOLATION_TIME_PERIOD, -3, 2)
+        self._write(ds.FOLLOWING_ERROR_WINDOW, int(round(cfg.following_error_window * cpm)))
+        self._write(ds.FOLLOWING_ERROR_TIMEOUT, int(round(cfg.following_error_timeout * 1000)))
+        low, high = sorted((cfg.to_counts(cfg.soft_limit_min), cfg.to_counts(cfg.soft_limit_max)))
+        self._write(ds.SOFTWARE_POSITION_LIMIT, low, 1)
+        self._write(ds.SOFTWARE_POSITION_LIMIT, high, 2)
+        self._write(ds.QUICK_STOP_DECELERATION, int(round(cfg.quick_stop_deceleration * cpm)))
+        self._write(ds.PROFILE_VELOCITY, int(round(cfg.profile_velocity * cpm)))
+        self._write(ds.PROFILE_ACCELERATION, int(round(cfg.profile_acceleration * cpm)))
+        self._write(ds.PROFILE_DECELERATION, int(round(cfg.profile_acceleration * cpm)))
+        self._write(ds.HOMING_METHOD, cfg.homing_method)
+        self._write(ds.HOMING_SPEEDS, int(round(cfg.homing_speed * cpm)), 1)
+        self._write(ds.MODES_OF_OPERATION, self.mode)
         try:
-            sdo[ds.HEARTBEAT_PRODUCER_TIME].raw = int(round(bus.heartbeat_period * 1000))
-            sdo[ds.COMMUNICATION_CYCLE_PERIOD].raw = int(round(bus.cycle_period * 1e6))
-            sdo[ds.INTERPOLATION_TIME_PERIOD][1].raw = int(round(bus.cycle_period * 1000))
-            sdo[ds.INTERPOLATION_TIME_PERIOD][2].raw = -3
-            sdo[ds.FOLLOWING_ERROR_WINDOW].raw = int(round(cfg.following_error_window * cpm))
-            sdo[ds.FOLLOWING_ERROR_TIMEOUT].raw = int(round(cfg.following_error_timeout * 1000))
-            low, high = sorted((cfg.to_counts(cfg.soft_limit_min), cfg.to_counts(cfg.soft_limit_max)))
-            sdo[ds.SOFTWARE_POSITION_LIMIT][1].raw = low
-            sdo[ds.SOFTWARE_POSITION_LIMIT][2].raw = high
-            sdo[ds.QUICK_STOP_DECELERATION].raw = int(round(cfg.quick_stop_deceleration * cpm))
-            sdo[ds.PROFILE_VELOCITY].raw = int(round(cfg.profile_velocity * cpm))
-            sdo[ds.PROFILE_ACCELERATION].raw = int(round(cfg.profile_acceleration * cpm))
-            sdo[ds.PROFILE_DECELERATION].raw = int(round(cfg.profile_acceleration * cpm))
-            sdo[ds.HOMING_METHOD].raw = cfg.homing_method
-            sdo[ds.HOMING_SPEEDS][1].raw = int(round(cfg.homing_speed * cpm))
-            sdo[ds.MODES_OF_OPERATION].raw = self.mode
             if bus.configure_pdos:
-                self._write_pdo_layout()
+                wanted = pdo_layout.wanted_layout(od, bus.velocity_feedforward)
+                pdo_layout.check_writable_layout(od, wanted, self.who)
+                self._write_pdo_layout(wanted)
+                source = "the layout written"
             else:
                 self.node.rpdo.read(from_od=True)
                 self.node.tpdo.read(from_od=True)
-            self.node.rpdo.subscribe()
+                source = "the drive's EDS (configure_pdos = false)"
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
-            raise DriveError(f"axis '{self.name}' (node {cfg.node_id}): configuration by SDO failed: {exc}") from None
-        self.node.tpdo[1].add_callback(self._on_tpdo1)
-        self.node.tpdo[2].add_callback(self._on_tpdo2)
+            raise DriveError(f"{self.who}: PDO configuration by SDO failed ({exc})") from None
+        self.layout = pdo_layout.used_layout(self.node, self.who, source)
+        self._echo = ds.SYNC_COUNTER_ECHO in self.layout.tx_objects() and pdo_layout.has_sync_echo(od)
+        self.node.rpdo.subscribe()
+        for number in self.layout.tpdo:
+            self.node.tpdo[number].add_callback(lambda pdo, n=number: self._on_tpdo(n, pdo))
 
-    def _write_pdo_layout(self) -> None:
-        for maps, layout in ((self.node.rpdo, ds.RPDO_LAYOUT), (self.node.tpdo, ds.TPDO_LAYOUT)):
-            for number, indices in layout.items():
-                pdo = maps[number]
+    def _write_pdo_layout(self, layout: pdo_layout.PdoLayout) -> None:
+        for maps, wanted in ((self.node.rpdo, layout.rpdo), (self.node.tpdo, layout.tpdo)):
+            for number, pdo in maps.map.items():
+                if number not in wanted:
+                    # a PDO the master does not use must not run (e.g. an EDS default TPDO3 on every SYNC)
+                    pdo.read(from_od=True)
+                    if pdo.enabled:
+                        pdo.enabled = False
+                        pdo.save()
+                    continue
                 pdo.clear()
-                for index in indices:
+                for index in wanted[number]:
                     pdo.add_variable(index)
                 pdo.cob_id = pdo.predefined_cob_id
                 pdo.trans_type = ds.SYNCHRONOUS
@@ -132,19 +239,29 @@ class Cia402Axis:
         self.mode = mode
 
     # --- reception (notifier thread) --------------------------------------------------------
-    def _on_tpdo1(self, pdo) -> None:
+    def sync_sent(self, counter: int) -> None:
+        """The bus is about to send SYNC `counter`: TPDOs without the echo belong to it from now on."""
         with self._cond:
-            self._partial = (pdo[ds.STATUSWORD].raw, pdo[ds.POSITION_ACTUAL].raw, pdo[ds.SYNC_COUNTER_ECHO].raw)
-            self._pending_tpdo2 = True
+            self._sync_counter = counter
 
-    def _on_tpdo2(self, pdo) -> None:
+    def _on_tpdo(self, number: int, pdo) -> None:
         with self._cond:
-            self._velocity_counts = pdo[ds.VELOCITY_ACTUAL].raw
-            self._ferr_counts = pdo[ds.FOLLOWING_ERROR_ACTUAL].raw
-            if self._pending_tpdo2 and self._partial is not None:
-                statusword, position, counter = self._partial
-                self._latest = Feedback(counter, statusword, position, self._velocity_counts, self._ferr_counts)
-                self._pending_tpdo2 = False
+            values = {var.index: var.raw for var in pdo.map if var.length}
+            if ds.SYNC_COUNTER_ECHO in values and self._echo:
+                counter = values.pop(ds.SYNC_COUNTER_ECHO)
+            elif self._echo:     # the echo rides in another TPDO of the same SYNC, sent before this one
+                counter = self._assembling_counter if self._assembling_counter is not None else -1
+            else:
+                counter = self._sync_counter
+            if counter != self._assembling_counter:
+                self._assembling, self._received, self._assembling_counter = {}, set(), counter
+            self._assembling.update(values)
+            self._received.add(number)
+            if self._received >= set(self.layout.tpdo):
+                a = self._assembling
+                self._latest = Feedback(counter, a[ds.STATUSWORD], a[ds.POSITION_ACTUAL], a[ds.VELOCITY_ACTUAL],
+                                        a.get(ds.FOLLOWING_ERROR_ACTUAL, 0))
+                self._received = set()
                 self._cond.notify_all()
 
     def wait_for(self, counter: int, deadline_s: float) -> bool:
@@ -231,7 +348,7 @@ class Cia402Axis:
             self._target_counts = fb.position
             self._target_velocity_counts = 0
         self.homed = succeeded
-        self.set_mode(ds.CSP if self.bus_config.mode == "csp" else ds.PROFILE_POSITION)
+        self.set_mode(self.cyclic_mode)
 
     def _homing_feedback(self) -> Optional[Feedback]:
         fb = self.feedback
@@ -249,8 +366,23 @@ class Cia402Axis:
         fb = self._homing_feedback()
         return fb is not None and bool(fb.statusword & ds.SW_OP_SPECIFIC_13)
 
+    def park(self) -> None:
+        """Shutting down: brake to standstill with the quick-stop ramp, then disable voltage, so the
+        drive is left SWITCH ON DISABLED (a drive in FAULT stays there: its fault is not acknowledged)."""
+        self.parking = True
+        self.target_state = ds.SWITCH_ON_DISABLED
+
+    def _parking_controlword(self, state: str) -> int:
+        fb = self.feedback
+        moving = fb is not None and abs(self.config.to_metres(fb.velocity)) > self.bus_config.stopped_velocity
+        if moving and state in (ds.OPERATION_ENABLED, ds.QUICK_STOP_ACTIVE):
+            return ds.CW_QUICK_STOP
+        return ds.CW_DISABLE_VOLTAGE
+
     def _controlword(self) -> int:
         state = self.state
+        if self.parking:
+            return self._parking_controlword(state)
         if self._fault_reset_phase == 2:      # bit 7 low first, so the next cycle is a rising edge
             self._fault_reset_phase = 1
             return 0
@@ -273,8 +405,14 @@ class Cia402Axis:
                     self._pp_new_setpoint = False
         return cw
 
+    def _rpdo_with(self, index: int):
+        for number, indices in self.layout.rpdo.items():
+            if index in indices:
+                return self.node.rpdo[number]
+        return None
+
     def write_rpdos(self) -> None:
-        """Fill and send RPDO1 (+ RPDO2) for the coming SYNC. Called with the bus' send lock held."""
+        """Fill and send the RPDOs for the coming SYNC. Called with the bus' send lock held."""
         fb = self.feedback
         if fb is not None and (self._target_counts is None or not self.accepts_motion):
             # not in motion control: hold the target on the actual position so enabling never jumps
@@ -282,20 +420,21 @@ class Cia402Axis:
             self._target_velocity_counts = 0
         cw = self._controlword()
         self._last_cw = cw
-        rpdo1 = self.node.rpdo[1]
-        rpdo1[ds.CONTROLWORD].raw = cw
-        rpdo1[ds.TARGET_POSITION].raw = self._target_counts if self._target_counts is not None else 0
-        rpdo1.transmit()
-        if self.bus_config.velocity_feedforward:
-            rpdo2 = self.node.rpdo[2]
-            rpdo2[ds.VELOCITY_OFFSET].raw = self._target_velocity_counts if self.mode == ds.CSP else 0
-            rpdo2.transmit()
+        values = {ds.CONTROLWORD: cw,
+                  ds.TARGET_POSITION: self._target_counts if self._target_counts is not None else 0,
+                  ds.VELOCITY_OFFSET: self._target_velocity_counts if self.mode == ds.CSP else 0}
+        for number, indices in self.layout.rpdo.items():
+            rpdo = self.node.rpdo[number]
+            for index in indices:
+                if index in values:
+                    rpdo[index].raw = values[index]
+            rpdo.transmit()
 
     def send_quick_stop_now(self) -> None:
-        """Out-of-cycle RPDO1 with the quick-stop controlword (fault reaction, not waiting for the cycle)."""
-        rpdo1 = self.node.rpdo[1]
-        rpdo1[ds.CONTROLWORD].raw = ds.CW_QUICK_STOP
-        rpdo1.transmit()
+        """Out-of-cycle RPDO with the quick-stop controlword (fault reaction, not waiting for the cycle)."""
+        rpdo = self._rpdo_with(ds.CONTROLWORD)
+        rpdo[ds.CONTROLWORD].raw = ds.CW_QUICK_STOP
+        rpdo.transmit()
 
     # --- per-cycle evaluation ---------------------------------------------------------------
     def finish_cycle(self, counter: int, sync_times: dict[int, float], now: float,

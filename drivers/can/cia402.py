@@ -11,7 +11,11 @@ from canopen.profiles.p402 import OperationMode, State402
 HEARTBEAT_PRODUCER_TIME = 0x1017
 COMMUNICATION_CYCLE_PERIOD = 0x1006
 SYNC_COUNTER_OVERFLOW = 0x1019
-SYNC_COUNTER_ECHO = 0x2010          # manufacturer object: the SYNC counter the TPDO values belong to
+SYNC_COUNTER_ECHO = 0x2010          # the mock drive's manufacturer object: the SYNC counter the TPDO values belong to
+DEVICE_TYPE = 0x1000
+ERROR_REGISTER = 0x1001
+IDENTITY = 0x1018
+SUPPORTED_DRIVE_MODES = 0x6502
 ERROR_CODE = 0x603F
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
@@ -39,12 +43,9 @@ INTERPOLATION_TIME_PERIOD = 0x60C2
 FOLLOWING_ERROR_ACTUAL = 0x60F4
 DIGITAL_INPUTS = 0x60FD
 
-# --- the project's PDO layout (matches the defaults in drivers/mock/cia402_drive.eds) ---------
-# RPDO1: controlword + target position; RPDO2: velocity offset (CSP velocity feed-forward).
-# TPDO1: statusword + position actual + SYNC counter echo; TPDO2: velocity actual + following error.
-# All synchronous (transmission type 1): RPDOs take effect at the next SYNC, TPDOs answer every SYNC.
-RPDO_LAYOUT = {1: (CONTROLWORD, TARGET_POSITION), 2: (VELOCITY_OFFSET,)}
-TPDO_LAYOUT = {1: (STATUSWORD, POSITION_ACTUAL, SYNC_COUNTER_ECHO), 2: (VELOCITY_ACTUAL, FOLLOWING_ERROR_ACTUAL)}
+# --- PDOs ------------------------------------------------------------------------------------
+# The layout is chosen per drive from its EDS (drivers/can/pdo_layout.py). Synchronous transmission
+# (type 1): RPDOs take effect at the next SYNC, TPDOs answer every SYNC.
 SYNCHRONOUS = 1
 
 # --- controlword ----------------------------------------------------------------------------
@@ -132,3 +133,8 @@ EMCY_NAMES = {
 CSP = OperationMode.CYCLIC_SYNCHRONOUS_POSITION
 PROFILE_POSITION = OperationMode.PROFILED_POSITION
 HOMING = OperationMode.HOMING
+
+# bit of each mode in 0x6502 "supported drive modes"
+MODE_SUPPORT_BIT = {PROFILE_POSITION: 0, HOMING: 5, CSP: 7}
+MODE_NAMES = {PROFILE_POSITION: "PP", HOMING: "HM", CSP: "CSP"}
+CIA402_PROFILE = 402        # 0x1000 low 16 bits

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, Optional
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from needle.config import StrictModel
 from needle.drivers.types import AXES
@@ -34,9 +34,10 @@ class BusConfig(StrictModel):
         return kwargs
 
 
-class AxisConfig(StrictModel):
-    name: Literal["needle", "probe_x", "probe_y", "probe_z"]
-    node_id: int = Field(ge=1, le=127)
+class DriveSettings(StrictModel):
+    """What the master must know about one axis' drive, besides its name and node id: scaling, limits,
+    supervision windows, homing, position mode and the drive's EDS (any CiA 402 drive)."""
+
     counts_per_metre: float = Field(1.0e6, gt=0, description="encoder/target scaling: counts per metre")
     invert: bool = Field(False, description="drive counts grow opposite to the axis' positive direction")
     soft_limit_min: float = Field(-0.09, description="software position limit, m (setpoints are clamped)")
@@ -46,10 +47,22 @@ class AxisConfig(StrictModel):
     quick_stop_deceleration: float = Field(0.2, gt=0, description="m/s^2 (0x6085)")
     profile_velocity: float = Field(0.01, gt=0, description="m/s, profile position fallback (0x6081)")
     profile_acceleration: float = Field(0.1, gt=0, description="m/s^2, profile position fallback (0x6083)")
-    homing_method: int = Field(35, description="CiA 402 homing method (0x6098): 35/37 current position, "
-                                              "17/18 negative/positive limit switch")
+    homing_method: int = Field(35, ge=-128, le=127, description="CiA 402 homing method (0x6098): 35/37 current "
+                                                                "position, 17/18 negative/positive limit switch")
     homing_speed: float = Field(0.005, gt=0, description="m/s while searching the switch (0x6099:1)")
-    eds: Optional[Path] = Field(None, description="the drive's EDS file (default: the shipped mock EDS)")
+    eds: Optional[Path] = Field(None, description="the drive's EDS file (default: the shipped mock EDS); a "
+                                                  "relative path is taken from the current directory")
+    mode: Optional[Literal["csp", "pp"]] = Field(None, description="this axis' position mode (default: the "
+                                                                  "bus' mode)")
+    vendor_id: Optional[int] = Field(None, ge=0, description="expected identity 0x1018:1 (checked at start)")
+    product_code: Optional[int] = Field(None, ge=0, description="expected identity 0x1018:2 (checked at start)")
+
+    @field_validator("eds")
+    @classmethod
+    def _eds_exists(cls, path: Optional[Path]) -> Optional[Path]:
+        if path is not None and not path.is_file():
+            raise ValueError(f"EDS file not found: {path} (give the path to the drive's .eds file)")
+        return path
 
     @model_validator(mode="after")
     def _limits_ordered(self):
@@ -57,6 +70,11 @@ class AxisConfig(StrictModel):
             raise ValueError(f"soft_limit_min ({self.soft_limit_min}) must be below soft_limit_max "
                              f"({self.soft_limit_max})")
         return self
+
+
+class AxisConfig(DriveSettings):
+    name: Literal["needle", "probe_x", "probe_y", "probe_z"]
+    node_id: int = Field(ge=1, le=127)
 
     def to_counts(self, metres: float) -> int:
         return int(round((-metres if self.invert else metres) * self.counts_per_metre))
@@ -66,8 +84,28 @@ class AxisConfig(StrictModel):
         return -value if self.invert else value
 
 
+def default_node_id(name: str) -> int:
+    """Node ids 1..4 in axis order, for drives whose configuration names none."""
+    return AXES.index(name) + 1
+
+
 def default_axes() -> tuple[AxisConfig, ...]:
-    return tuple(AxisConfig(name=name, node_id=k + 1) for k, name in enumerate(AXES))
+    return tuple(AxisConfig(name=name, node_id=default_node_id(name)) for name in AXES)
+
+
+class AxisDriveSection(DriveSettings):
+    """One axis' drive as a scenario gives it (`[drives.axes.<axis>]`); what is left out keeps its
+    default (node id: 1..4 in axis order; soft limits: the control layer's position limits)."""
+
+    node_id: Optional[int] = Field(None, ge=1, le=127, description="CANopen node id (default: 1..4 in the "
+                                                                  "order needle, probe_x, probe_y, probe_z)")
+
+    def axis_config(self, name: str, soft_limits: tuple[float, float]) -> AxisConfig:
+        values = self.model_dump(exclude_unset=True)
+        values["node_id"] = self.node_id or default_node_id(name)
+        values.setdefault("soft_limit_min", soft_limits[0])
+        values.setdefault("soft_limit_max", soft_limits[1])
+        return AxisConfig(name=name, **values)
 
 
 class StageBusConfig(StrictModel):

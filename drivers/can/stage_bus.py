@@ -79,7 +79,20 @@ class StageBus:
     def start(self) -> None:
         """Configure every drive by SDO, start PDOs (NMT OPERATIONAL) and arm the heartbeat watchdog."""
         for axis in self.axes.values():
+            identity = axis.read_identity()
             axis.configure()
+            skipped = "; not in its EDS, left as the drive has them: " + ", ".join(
+                f"0x{index:04X}" for index in dict.fromkeys(axis.skipped)) if axis.skipped else ""
+            echo = "SYNC counter echo" if axis._echo else "freshness from TPDO arrival after the SYNC"
+            self._log(Event(self.clock.now(), f"drivers.can.{axis.name}", "DRIVE_IDENTITY",
+                            f"{axis.who}: {identity.describe()}; {echo}{skipped}",
+                            Severity.WARNING if axis.skipped else Severity.INFO,
+                            {"vendor_id": identity.vendor_id, "product_code": identity.product_code,
+                             "revision": identity.revision, "serial": identity.serial,
+                             "device_type": identity.device_type, "supported_modes": identity.supported_modes,
+                             "rpdo": {str(k): list(v) for k, v in axis.layout.rpdo.items()},
+                             "tpdo": {str(k): list(v) for k, v in axis.layout.tpdo.items()},
+                             "skipped": sorted(set(axis.skipped))}))
             node = axis.node
             node.nmt.add_heartbeat_callback(lambda state, a=axis: self._on_heartbeat(a, state))
             node.emcy.add_callback(lambda emcy, a=axis: self._on_emcy(a, emcy))
@@ -96,16 +109,30 @@ class StageBus:
         if not self.simulated:
             self.watchdog.start_thread()
 
-    def close(self) -> None:
+    def close(self, park_timeout: float = 1.0, each_cycle: Optional[Callable[[dict], None]] = None) -> None:
+        """Leave the drives SWITCH ON DISABLED (braked to standstill first), then NMT PRE-OPERATIONAL.
+        `each_cycle`: as for run_until (a sim-clock caller steps its world there)."""
         self.watchdog.stop_thread()
         self.closing = True       # the drives now leave OPERATIONAL because we told them to: no fault
         try:
+            if self.started and self.bus_error is None:
+                self._park(park_timeout, each_cycle)
             if self.started:
                 for axis in self.axes.values():
                     axis.node.nmt.state = "PRE-OPERATIONAL"
         except (can.CanError, RuntimeError):
             pass
         self.network.disconnect()
+
+    def _park(self, timeout: float, each_cycle) -> None:
+        for axis in self.axes.values():
+            axis.park()
+        resting = (ds.SWITCH_ON_DISABLED, ds.FAULT)
+        parked = self.run_until(lambda: all(a.state in resting or a.feedback is None for a in self.axes.values()),
+                                timeout, each_cycle)
+        states = ", ".join(f"{a.name}: {a.state}" for a in self.axes.values())
+        self._log(Event(self.clock.now(), "drivers.can", "PARKED" if parked else "PARK_INCOMPLETE",
+                        f"closing: {states}", Severity.INFO if parked else Severity.WARNING))
 
     def __enter__(self):
         return self
@@ -126,6 +153,7 @@ class StageBus:
             try:
                 for axis in self.axes.values():
                     axis.write_rpdos()
+                    axis.sync_sent(counter)
                 self.network.sync.transmit(counter)
             except can.CanError as exc:
                 self._on_bus_error(exc, now)
