@@ -83,6 +83,9 @@ def main(args: argparse.Namespace) -> int:
         sequences = sequences[: args.max_sequences]
     factories = tracker_factories(args.tracker, args.checkpoint, args.ablation)
     out = prepare_out(args.out)
+    grouping = resolve_groups(sequences)
+    if grouping.note():
+        print(f"needle eval: {grouping.note()}", file=sys.stderr)
 
     from tqdm import tqdm
     bar = tqdm(total=len(sequences) * len(factories), unit="seq", disable=args.json, dynamic_ncols=True)
@@ -91,9 +94,6 @@ def main(args: argparse.Namespace) -> int:
         bar.set_description(f"{tracker} {sequence}")
         bar.update(1)
 
-    grouping = resolve_groups(sequences)
-    if grouping.note():
-        print(f"needle eval: {grouping.note()}", file=sys.stderr)
     results = evaluate(factories, sequences, progress, grouping)
     bar.close()
     predictions = write_predictions(out, results)

@@ -24,6 +24,8 @@ class DimensionReport:
     missing: tuple[str, ...]           # sequences without a usable label (counted under "all")
     problems: tuple[str, ...]          # why present keys were unusable (distinct texts)
     found_keys: tuple[str, ...]        # meta.json keys seen on the sequences that lack a label
+    without_meta: int = 0              # of the missing: sequences with no (or an empty) meta.json
+    without_key: int = 0               # of the missing: a meta.json without any accepted key
 
     @property
     def clean(self) -> bool:
@@ -36,16 +38,21 @@ class DimensionReport:
         if other:
             parts.append("read from " + ", ".join(f"'{k}' ({n} sequence{'s' * (n != 1)})" for k, n in other.items()))
         if self.missing:
-            why = "; ".join(self.problems) if self.problems else f"meta.json has no '{self.dimension}' key"
-            found = list(self.found_keys[:_SHOWN_KEYS]) + (["..."] if len(self.found_keys) > _SHOWN_KEYS else [])
-            parts.append(f"{len(self.missing)} of {sequences} sequences ungrouped ({why}; found: "
-                         f"{', '.join(found) if found else 'no keys'}), counted under '{UNGROUPED}'")
+            reasons = list(self.problems)
+            if self.without_key:
+                found = list(self.found_keys[:_SHOWN_KEYS]) + (["..."] if len(self.found_keys) > _SHOWN_KEYS else [])
+                reasons.append(f"meta.json has no '{self.dimension}' key (accepted: "
+                               f"{', '.join(GROUP_KEYS[self.dimension])}; found: {', '.join(found) or 'none'})")
+            if self.without_meta:
+                reasons.append(f"{self.without_meta} without meta.json")
+            parts.append(f"{len(self.missing)} of {sequences} sequences ungrouped, counted under "
+                         f"'{UNGROUPED}': {'; '.join(reasons)}")
         return f"{self.dimension} " + "; ".join(parts)
 
     def to_json(self) -> dict:
         return {"keys_used": dict(self.keys_used), "accepted_keys": list(GROUP_KEYS[self.dimension]),
                 "ungrouped_sequences": list(self.missing), "problems": list(self.problems),
-                "keys_found_where_missing": list(self.found_keys)}
+                "keys_found_where_missing": list(self.found_keys), "without_meta_json": self.without_meta}
 
 
 @dataclass(frozen=True)
@@ -73,18 +80,21 @@ def resolve_groups(sequences: list[Sequence]) -> Grouping:
     reports = []
     for dimension in GROUP_KEYS:
         used: Counter[str] = Counter()
-        missing, problems, found = [], [], set()
+        missing, problems, found, without_meta, without_key = [], [], set(), 0, 0
         for sequence in sequences:
             label = sequence.group(dimension)
             if label.value is None:
                 missing.append(sequence.name)
                 if label.problem and label.problem not in problems:
                     problems.append(label.problem)
+                without_meta += not sequence.meta
+                without_key += bool(sequence.meta) and label.key is None
                 found |= {str(k) for k in sequence.meta if k not in RESERVED_META}
                 values[sequence.name][dimension] = UNGROUPED
             else:
                 used[label.key] += 1
                 values[sequence.name][dimension] = label.value
-        reports.append(DimensionReport(dimension, dict(used), tuple(missing), tuple(problems), tuple(sorted(found))))
+        reports.append(DimensionReport(dimension, dict(used), tuple(missing), tuple(problems), tuple(sorted(found)),
+                                       without_meta, without_key))
     labels = {name: (v["medium"], v["case"]) for name, v in values.items()}
     return Grouping(labels, tuple(reports))
