@@ -42,6 +42,7 @@ class MediumParams(StrictModel):
     tissue_grey: float = Field(46.0, ge=10, le=200, description="display grey of mean speckle at 0 dB gain")
     noise_db: float = Field(-36.0, ge=-60, le=10, description="electronic noise power before TGC")
     near_field_db: float = Field(6.0, ge=0, le=20, description="bright reverberation band under the probe face")
+    blur_px: float = Field(0.0, ge=0, le=5, description="display smoothing (Gaussian sigma, px) after compression")
     # needle
     shaft_db: float = Field(32.0, ge=0, le=60, description="specular shaft level at 0 deg")
     tip_db: float = Field(37.0, ge=0, le=60)

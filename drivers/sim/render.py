@@ -11,6 +11,16 @@ then an elevation blend of two of them (only when the elevation changed), one su
 the needle layer, noise and a log-compression. Moving the probe in x or z translates the speckle;
 moving it in y decorrelates it, as with a real thin imaging plane.
 
+Probe geometry (scan.py): echoes are formed on the probe's beam grid. For a linear array that is the
+display itself; for a convex array it is a polar grid (range x beam angle): the tissue texture is
+sampled onto it with one `remap`, gains, shadows and reverberations run along its beams, and a last
+`remap` scan-converts the 8-bit image to the display, black outside the fan.
+
+Tissue-fixed structures (structures.py, read from each scene): point reflectors (PSF stamps), cysts
+(darker discs with posterior enhancement), bright sheets crossing the path, shadowing bodies (bright
+upper surface, shadow along the beams below) and second needles / retraction traces (extra shaft
+points of the needle layer).
+
 Needle: the shaft points are weighted by the elevation beam profile (a thin imaging plane: ~0
 beyond the half-width) and a specular factor that falls with the shaft's angle to the probe face;
 the tip gets its own echo; reverberation copies at the wall spacing and a comet tail ring down
@@ -26,6 +36,8 @@ import numpy as np
 import scipy.fft
 
 from needle.drivers.sim.media import MediumParams, preset
+from needle.drivers.sim.scan import ProbeGeometry, ScanGeometry
+from needle.drivers.sim.structures import Structures
 from needle.drivers.sim.world import Scene, beam_profile
 from needle.drivers.types import Frame
 from needle.geometry import ImageGeometry
@@ -56,17 +68,30 @@ class Renderer:
     texture_cols = 1152    # lateral period of the tissue texture, px (wider than the image)
     noise_margin = 256     # extra noise columns to draw per-frame offsets from
 
-    def __init__(self, geometry: ImageGeometry, medium: MediumParams, seed: int = 0):
+    def __init__(self, geometry: ImageGeometry, medium: MediumParams, seed: int = 0,
+                 probe: ProbeGeometry | None = None):
         self.geometry = geometry
         self.medium = medium
         self.seed = int(seed)
+        self.scan = ScanGeometry(probe or ProbeGeometry(), geometry.width_px, geometry.height_px,
+                                 geometry.spacing_x, geometry.spacing_z)
+        self.grid_shape = self.scan.grid_shape
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0xB0DE]))
         self._row_gain, self._noise_gain = self._row_profiles()
-        g = geometry
-        rows = scipy.fft.next_fast_len(int(math.ceil((self.top_margin + g.depth_m + self.bottom_margin)
-                                                     / g.spacing_z)))
+        g, scan = geometry, self.scan
+        top = max(self.top_margin, 0.004 - scan.z_top)
+        rows = scipy.fft.next_fast_len(int(math.ceil((top + scan.range_max + self.bottom_margin) / g.spacing_z)))
         cols = scipy.fft.next_fast_len(max(self.texture_cols, g.width_px + 64))
-        self.layout = TextureLayout(rows=rows, cols=cols, x0=-cols * g.spacing_x / 2.0, z0=-self.top_margin)
+        self.layout = TextureLayout(rows=rows, cols=cols, x0=-cols * g.spacing_x / 2.0, z0=-top)
+        if not scan.linear:
+            # the tissue is first shifted into a display-sized Cartesian window (one sub-pixel
+            # warpAffine, as for a linear probe), then resampled onto the polar beam grid with fixed
+            # maps; the 8-bit result is scan-converted back with fixed maps
+            x, z = scan.grid_centres_probe()
+            u, v = scan.pixel_coordinates(x, z)
+            self._grid_from_window = cv2.convertMaps((u - 0.5).astype(np.float32), (v - 0.5).astype(np.float32),
+                                                     cv2.CV_16SC2)
+            self._display_maps = cv2.convertMaps(*scan.display_maps(), cv2.CV_16SC2)
         echo = self._echogenicity(rng)
         slabs = [self._speckle_slab(rng) for _ in range(self.slab_count)]
         # per slab k: echo-weighted |Z_k|^2 and 2 Re(Z_k conj Z_k+1) (cross term with the next slab)
@@ -78,22 +103,27 @@ class Renderer:
         self._blended = np.empty((rows, cols), np.float32)
         # electronic noise: a precomputed field (already scaled by the noise's row gain) read at a
         # random lateral offset per frame, so that it changes from frame to frame at no cost
-        noise = rng.exponential(1.0, size=(g.height_px, g.width_px + self.noise_margin)).astype(np.float32)
+        noise = rng.exponential(1.0, size=(self.grid_shape[0], self.grid_shape[1] + self.noise_margin))
+        noise = noise.astype(np.float32)
         self._noise = cv2.GaussianBlur(noise, (0, 0), 0.7) * self._noise_gain
         self._shaft_arc = np.arange(0.0, 0.4, 0.5e-3)
         profile = np.convolve(rng.standard_normal(len(self._shaft_arc) + 6), np.ones(4) / 2.0, mode="same")[3:-3]
         self._shaft_gain = np.power(10.0, 2.5 * profile / 10.0)
+        trace_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x7ACE]))
+        self._trace_gain = np.where(trace_rng.random(len(self._shaft_arc)) < 0.3, 1.0, 0.15)
         self._occluder_half_width = float(rng.uniform(0.010, 0.018))  # m
         self._occluder_depth = float(rng.uniform(0.2, 0.6))            # fraction of the tip depth
         m = medium
         self._alpha = 255.0 / m.dynamic_range_db * 10.0 / _LN10          # grey per ln(power)
         self._beta = m.tissue_grey
         self._floor = float(math.exp(-self._beta / self._alpha))         # power that maps to grey 0
+        self._stamp = _psf_stamp(m.speckle_sigma_lateral_px, 0.8 * m.speckle_sigma_axial_px)
 
     @classmethod
     def for_world(cls, world, seed: int | None = None, medium: MediumParams | None = None) -> "Renderer":
-        """A renderer for a world's image geometry and medium preset (no per-sequence spread)."""
-        return cls(world.geometry, medium or preset(world.config.medium), world.seed if seed is None else seed)
+        """A renderer for a world's image geometry, probe and medium preset (no per-sequence spread)."""
+        return cls(world.geometry, medium or preset(world.config.medium), world.seed if seed is None else seed,
+                   probe=world.config.image.probe)
 
     # -------------------------------------------------------------------------------- precompute
 
@@ -177,8 +207,8 @@ class Renderer:
 
     def _row_profiles(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-row power gain of the echoes (attenuation, TGC, near field, gain) and of the noise."""
-        m, g = self.medium, self.geometry
-        depth_cm = (np.arange(g.height_px) + 0.5) * g.spacing_z * 100.0
+        m, scan = self.medium, self.scan
+        depth_cm = (np.arange(self.grid_shape[0]) + 0.5) * scan.range_step * 100.0
         tgc_db = m.tgc_compensation * m.attenuation_db_cm * depth_cm
         echo_db = m.gain_db - m.attenuation_db_cm * depth_cm + tgc_db + m.near_field_db * np.exp(-depth_cm / 0.35)
         noise_db = m.gain_db + m.noise_db + tgc_db
@@ -193,25 +223,37 @@ class Renderer:
         rng = np.random.default_rng([self.seed, int(round(scene.t * 1e4)) & 0xFFFFFFFF])
         ox, oy, oz = scene.tissue_offset
         probe = scene.probe
-        # tissue-frame position of the image's top-left pixel edge, in texture pixels
-        tx = (probe.x - ox - lay.x0) / g.spacing_x - g.width_px / 2.0
-        ty = (probe.z - oz - lay.z0) / g.spacing_z
         tissue = self._tissue_at_elevation(probe.y - oy)
-        shift = np.float32([[1.0, 0.0, tx], [0.0, 1.0, ty]])
+        # tissue-frame offset of the probe, in texture pixels
+        dx, dz = (probe.x - ox) / g.spacing_x, (probe.z - oz) / g.spacing_z
+        cols = self.grid_shape[1]
+        shift = np.float32([[1.0, 0.0, dx - lay.x0 / g.spacing_x - g.width_px / 2.0],
+                            [0.0, 1.0, dz + (self.scan.z_top - lay.z0) / g.spacing_z]])
         power = cv2.warpAffine(tissue, shift, (g.width_px, g.height_px),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
-
+        if not self.scan.linear:
+            power = cv2.remap(power, *self._grid_from_window, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        structures = _StructureLayer(self, scene)
+        structures.apply_to_tissue(power)
         needle = _NeedleLayer(self, scene)
         needle.shadow(power)
         needle.add_to(power)
+        structures.add_reflectors(power)
         power *= self._row_gain
+        structures.shadow(power)
         if scene.occluded:
             needle.occlude(power)
         nx = int(rng.integers(0, self.noise_margin))
-        cv2.add(power, self._noise[:, nx:nx + g.width_px], dst=power)
+        cv2.add(power, self._noise[:, nx:nx + cols], dst=power)
         np.maximum(power, self._floor, out=power)
         cv2.log(power, power)
-        return cv2.convertScaleAbs(power, alpha=self._alpha, beta=self._beta)
+        image = cv2.convertScaleAbs(power, alpha=self._alpha, beta=self._beta)
+        if m.blur_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), m.blur_px)
+        if not self.scan.linear:
+            image = cv2.remap(image, *self._display_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+        return image
 
     def _tissue_at_elevation(self, y: float) -> np.ndarray:
         """Echo power texture of the tissue plane at elevation y (tissue frame): the two nearest slabs
@@ -228,6 +270,17 @@ class Renderer:
             self._blend_key = key
         return self._blended
 
+    def scan_lateral_step(self, row: float) -> float:
+        """Width of one beam-grid column at a grid row, m (linear: the pixel spacing)."""
+        scan = self.scan
+        if scan.linear:
+            return scan.spacing_x
+        return scan.angle_step * (scan.probe.radius_m + max(row, 0.0) * scan.range_step)
+
+    def trace_texture(self, arc: np.ndarray) -> np.ndarray:
+        """A retraction trace is dotted (gas and blood in the track): sparse bright spots along it."""
+        return np.interp(arc, self._shaft_arc, self._trace_gain)
+
     def shaft_texture(self, arc: np.ndarray) -> np.ndarray:
         """Echo strength along the shaft (fixed to the needle): surface finish and coupling vary."""
         return np.interp(arc, self._shaft_arc, self._shaft_gain)
@@ -237,6 +290,144 @@ class Renderer:
                      probe_pose=scene.probe, source_id=source_id, index=index)
 
 
+def cast_shadow(power: np.ndarray, row_gain: np.ndarray, centre_col: float, top_row: float, half_cols: float,
+                curve_rows: float, attenuation_db: float, edge_db: float, weight: float = 1.0) -> None:
+    """A body above (centre_col, top_row) of the beam grid: a bright curved upper surface and a shadow
+    along the beams below it, with soft edges (diffraction). `weight` in [0, 1] scales both (elevation
+    overlap with the beam)."""
+    height, width = power.shape
+    c0, c1 = int(max(0, centre_col - half_cols)), int(min(width, centre_col + half_cols + 1))
+    if c1 <= c0 or half_cols <= 0 or weight <= 0:
+        return
+    cols = np.arange(c0, c1, dtype=np.float32) + 0.5
+    x = (cols - centre_col) / half_cols                         # -1..1 across the body
+    top = top_row + curve_rows * (x * x)                        # convex upper surface
+    rows = np.arange(height, dtype=np.float32)[:, None] + 0.5
+    edge_in = np.clip((1.0 - np.abs(x)) / 0.6, 0.0, 1.0)
+    taper = edge_in * edge_in * (3.0 - 2.0 * edge_in)           # smooth penumbra
+    below = np.clip((rows - top[None, :]) / 3.0, 0.0, 1.0)
+    blocked = weight * (1.0 - 10.0 ** (-0.1 * attenuation_db))
+    power[:, c0:c1] *= 1.0 - blocked * (taper[None, :] * below)
+    edge = np.exp(-0.5 * ((rows - top[None, :]) / 1.2) ** 2) * (taper ** 2)[None, :]
+    power[:, c0:c1] += (weight * _db(edge_db) * edge) * row_gain
+
+
+def _psf_stamp(sigma_x: float, sigma_y: float) -> np.ndarray:
+    """A point echo's power on the grid: the PSF squared (peak 1), out to 3.5 sigma."""
+    hx, hy = int(math.ceil(3.5 * sigma_x)), int(math.ceil(3.5 * sigma_y))
+    x = np.arange(-hx, hx + 1, dtype=np.float32)[None, :]
+    y = np.arange(-hy, hy + 1, dtype=np.float32)[:, None]
+    return np.exp(-0.5 * ((x / sigma_x) ** 2 + (y / sigma_y) ** 2)).astype(np.float32)
+
+
+def _resample(points: np.ndarray, spacing: float) -> np.ndarray:
+    """A polyline resampled at about `spacing` along its length."""
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    where = np.linspace(0.0, arc[-1], max(2, int(math.ceil(arc[-1] / spacing)) + 1))
+    return np.stack([np.interp(where, arc, points[:, k]) for k in range(3)], axis=1)
+
+
+class _StructureLayer:
+    """The tissue-fixed structures of one scene on the beam grid."""
+
+    def __init__(self, renderer: Renderer, scene: Scene):
+        self.r, self.s = renderer, scene.structures
+        self.to_probe = np.asarray(scene.tissue_offset) - scene.probe.position
+        self.half_width = scene.beam_half_width
+
+    def _grid(self, p_tissue) -> tuple[np.ndarray, float, float]:
+        p = np.asarray(p_tissue, float) + self.to_probe
+        col, row = self.r.scan.probe_to_grid(p[0], p[2])
+        return p, float(col), float(row)
+
+    def apply_to_tissue(self, power: np.ndarray) -> None:
+        """Cysts (darker discs, brighter below) and sheets (bright lines) change the echogenicity."""
+        if self.s.empty:
+            return
+        height, width = power.shape
+        scan = self.r.scan
+        for cyst in self.s.cysts:
+            p, col, row = self._grid(cyst.centre)
+            if abs(p[1]) >= cyst.radius:
+                continue
+            a = math.sqrt(cyst.radius ** 2 - p[1] ** 2)
+            ac, ar = a / self.r.scan_lateral_step(row), a / scan.range_step
+            c0, c1 = int(max(0, col - ac - 2)), int(min(width, col + ac + 3))
+            r0 = int(max(0, row - ar - 2))
+            r1 = int(min(height, row + ar + 3 + 4 * ar))
+            if c1 <= c0 or r1 <= r0:
+                continue
+            cc = (np.arange(c0, c1, dtype=np.float32) + 0.5 - col) / ac
+            rr = (np.arange(r0, r1, dtype=np.float32) + 0.5 - row) / ar
+            dist = np.sqrt(cc[None, :] ** 2 + rr[:, None] ** 2)
+            inside = np.clip((1.0 - dist) * ar / 1.5 + 0.5, 0.0, 1.0)      # ~1.5 px soft edge
+            below = np.clip(1.0 - np.abs(cc), 0.0, 1.0)[None, :] ** 0.5 * (rr[:, None] > 0) \
+                * np.exp(-np.maximum(rr[:, None] - 1.0, 0.0) / 3.0) * (1.0 - inside)
+            level_db = cyst.echo_db * inside + cyst.enhancement_db * below
+            power[r0:r1, c0:c1] *= np.power(10.0, level_db / 10.0).astype(np.float32)
+        for sheet in self.s.sheets:
+            dy = abs(sheet.y_centre + self.to_probe[1])
+            if dy > sheet.half_extent_y + self.half_width:
+                continue
+            fade = float(np.clip((sheet.half_extent_y + self.half_width - dy) / self.half_width, 0.0, 1.0))
+            (xa, za), (xb, zb) = sheet.start, sheet.end
+            length = math.hypot(xb - xa, zb - za)
+            n = max(2, int(length / (0.5 * min(scan.spacing_x, scan.spacing_z))))
+            t = np.linspace(0.0, 1.0, n)
+            x = xa + t * (xb - xa) + self.to_probe[0]
+            z = za + t * (zb - za) + self.to_probe[2]
+            col, row = scan.probe_to_grid(x, z)
+            inside = (col > -5) & (col < width + 5) & (row > -5) & (row < height + 5)
+            if not inside.any():
+                continue
+            col, row = col[inside], row[inside]
+            pad = int(math.ceil(sheet.thickness / scan.range_step * 2 + 4))
+            c0, c1 = int(max(0, col.min() - pad)), int(min(width, col.max() + pad + 1))
+            r0, r1 = int(max(0, row.min() - pad)), int(min(height, row.max() + pad + 1))
+            if c1 <= c0 or r1 <= r0:
+                continue
+            mask = np.zeros((r1 - r0, c1 - c0), np.float32)
+            cc = np.clip(np.floor(col).astype(int) - c0, 0, c1 - c0 - 1)
+            rr = np.clip(np.floor(row).astype(int) - r0, 0, r1 - r0 - 1)
+            mask[rr, cc] = 1.0
+            sigma = max(0.6, 0.5 * sheet.thickness / scan.range_step)
+            mask = cv2.GaussianBlur(mask, (0, 0), sigmaX=0.8, sigmaY=sigma)
+            mask /= max(float(mask.max()), 1e-6)
+            power[r0:r1, c0:c1] *= 1.0 + (fade * (_db(sheet.level_db) - 1.0)) * mask
+
+    def add_reflectors(self, power: np.ndarray) -> None:
+        """Bright point reflectors: PSF-shaped echoes weighted by the elevation beam profile."""
+        stamp = self.r._stamp
+        hy, hx = stamp.shape[0] // 2, stamp.shape[1] // 2
+        height, width = power.shape
+        for reflector in self.s.reflectors:
+            p, col, row = self._grid(reflector.position)
+            level = _db(reflector.level_db) * float(beam_profile(p[1], self.half_width))
+            if level < 1e-2 or p[2] < 0:
+                continue
+            c, r = int(math.floor(col)), int(math.floor(row))
+            c0, c1, r0, r1 = c - hx, c + hx + 1, r - hy, r + hy + 1
+            if c1 <= 0 or r1 <= 0 or c0 >= width or r0 >= height:
+                continue
+            sc0, sr0 = max(0, -c0), max(0, -r0)
+            sc1, sr1 = stamp.shape[1] - max(0, c1 - width), stamp.shape[0] - max(0, r1 - height)
+            power[max(0, r0):min(height, r1), max(0, c0):min(width, c1)] += level * stamp[sr0:sr1, sc0:sc1]
+
+    def shadow(self, power: np.ndarray) -> None:
+        """Shadowing bodies: bright upper surface and a shadow along the beams below."""
+        for body in self.s.shadowers:
+            p, col, row = self._grid(body.centre)
+            overlap = (body.half_thickness + self.half_width - abs(p[1])) / self.half_width
+            weight = float(np.clip(overlap, 0.0, 1.0))
+            if weight <= 0:
+                continue
+            half_cols = body.half_width / self.r.scan_lateral_step(row)
+            half_rows = 0.5 * body.half_width / self.r.scan.range_step
+            cast_shadow(power, self.r._row_gain, col, row - half_rows, half_cols, half_rows,
+                        body.attenuation_db, body.edge_db, weight)
+
+
 class _NeedleLayer:
     """The needle's echoes in one image, computed in a region of interest around the shaft."""
 
@@ -244,33 +435,45 @@ class _NeedleLayer:
 
     def __init__(self, renderer: Renderer, scene: Scene):
         self.r, self.scene = renderer, scene
-        g, m = renderer.geometry, renderer.medium
-        self.height, self.width = g.height_px, g.width_px
+        m, scan = renderer.medium, renderer.scan
+        self.height, self.width = renderer.grid_shape
         # room for the PSF's tails: a needle echo 40 dB above the speckle still shows 4 sigma out
         self.pad = int(math.ceil(4.5 * max(m.speckle_sigma_lateral_px, m.speckle_sigma_axial_px))) + 3
         probe = scene.probe.position
         pts = np.asarray(scene.shaft) - probe
-        u = pts[:, 0] / g.spacing_x + g.width_px / 2.0
-        v = pts[:, 2] / g.spacing_z
+        weight, in_beam = self._shaft_weights(pts, scene.direction, _db(m.shaft_db), m.specular_width_deg,
+                                              m.specular_floor, renderer.shaft_texture(self._arc(pts)))
+        # tissue-fixed second needles and retraction traces join the shaft's points (a trace is a
+        # weak, diffuse, dotted echo and casts no shadow)
+        casts = [np.ones(len(pts), bool)]
+        to_probe = np.asarray(scene.tissue_offset) - probe
+        for track in scene.structures.tracks:
+            points = _resample(np.asarray(track.points) + to_probe, 2e-4)
+            arc = self._arc(points)
+            if track.kind == "needle":
+                w, b = self._shaft_weights(points, points[-1] - points[0], _db(track.level_db), m.specular_width_deg,
+                                           m.specular_floor, renderer.shaft_texture(arc))
+            else:
+                w, b = self._shaft_weights(points, points[-1] - points[0], _db(track.level_db), 90.0, 0.3,
+                                           renderer.trace_texture(arc))
+            pts = np.concatenate([pts, points])
+            weight, in_beam = np.concatenate([weight, w]), np.concatenate([in_beam, b])
+            casts.append(np.full(len(points), track.kind == "needle"))
+        casts = np.concatenate(casts)
+        u, v = scan.probe_to_grid(pts[:, 0], pts[:, 2])
         tip = np.asarray(scene.tip) - probe
-        self.tip_uv = (tip[0] / g.spacing_x + g.width_px / 2.0, tip[2] / g.spacing_z)
-        in_beam = beam_profile(pts[:, 1], scene.beam_half_width)
-        tangent = np.gradient(pts, axis=0) if len(pts) > 1 else np.array([scene.direction])
-        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-        incline = np.degrees(np.arcsin(np.clip(np.abs(tangent[:, 2]), 0.0, 1.0)))
-        specular = m.specular_floor + (1.0 - m.specular_floor) * np.exp(-(incline / m.specular_width_deg) ** 2)
-        weight = _db(m.shaft_db) * specular * in_beam * renderer.shaft_texture(self._arc(pts))
-        weight[pts[:, 2] < 0] = 0.0  # above the tissue surface nothing echoes
+        self.tip_uv = tuple(float(c) for c in scan.probe_to_grid(tip[0], tip[2]))
         self.tip_level = _db(m.tip_db) * float(beam_profile(tip[1], scene.beam_half_width))
         keep = (weight > 1e-3) & (u > -self.pad) & (u < self.width + self.pad) & (v > -self.pad) & (v < self.height + self.pad)
         self.u, self.v, self.weight, self.in_beam = u[keep], v[keep], weight[keep], in_beam[keep]
+        self.casts = casts[keep]
         tip_visible = self.tip_level > 1e-3 and -self.pad < self.tip_uv[0] < self.width + self.pad \
             and -self.pad < self.tip_uv[1] < self.height + self.pad
         self.tip_visible = tip_visible
         self.empty = len(self.u) == 0 and not tip_visible
         # an out-of-plane needle meets the thin beam over a short stretch only
         self.cross_section = abs(float(np.asarray(scene.direction)[1])) > 0.5
-        od_px = scene.needle_od / g.spacing_z
+        od_px = scene.needle_od / scan.range_step
         self.wall_px = max(2, int(round(od_px)))
         if not self.empty:
             us = np.append(self.u, self.tip_uv[0]) if tip_visible else self.u
@@ -282,6 +485,22 @@ class _NeedleLayer:
             self.r1 = int(min(self.height, math.ceil(vs.max()) + self.pad + ring))
             if self.c1 <= self.c0 or self.r1 <= self.r0:
                 self.empty = True
+
+    def _shaft_weights(self, pts: np.ndarray, direction, level: float, width_deg: float, floor: float,
+                       texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Echo weight of shaft points (P) and their elevation beam factor: specular, so it falls with
+        the angle between the shaft and the plane normal to the beam through each point."""
+        scan = self.r.scan
+        in_beam = beam_profile(pts[:, 1], self.scene.beam_half_width)
+        tangent = np.gradient(pts, axis=0) if len(pts) > 1 else np.array([direction], float)
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+        beam = scan.beam_direction(pts[:, 0], pts[:, 2])
+        facing = np.abs(tangent[:, 0] * beam[:, 0] + tangent[:, 2] * beam[:, 1])
+        incline = np.degrees(np.arcsin(np.clip(facing, 0.0, 1.0)))
+        specular = floor + (1.0 - floor) * np.exp(-(incline / width_deg) ** 2)
+        weight = level * specular * in_beam * texture
+        weight[pts[:, 2] < 0] = 0.0  # above the tissue surface nothing echoes
+        return weight, in_beam
 
     @staticmethod
     def _arc(points: np.ndarray) -> np.ndarray:
@@ -332,14 +551,15 @@ class _NeedleLayer:
     def shadow(self, power: np.ndarray) -> None:
         """The needle blocks part of the beam: tissue below it (same column) is darker."""
         strength = self.r.medium.shadow_strength
-        if self.empty or strength <= 0 or len(self.u) == 0:
+        if self.empty or strength <= 0 or not self.casts.any():
             return
         ncols = self.c1 - self.c0
-        cols = np.clip(np.floor(self.u).astype(int) - self.c0, 0, ncols - 1)
+        u, v, in_beam = self.u[self.casts], self.v[self.casts], self.in_beam[self.casts]
+        cols = np.clip(np.floor(u).astype(int) - self.c0, 0, ncols - 1)
         start = np.full(ncols, self.height, dtype=np.float64)
         block = np.zeros(ncols)
-        np.minimum.at(start, cols, self.v + self.wall_px)
-        np.maximum.at(block, cols, strength * self.in_beam)
+        np.minimum.at(start, cols, v + self.wall_px)
+        np.maximum.at(block, cols, strength * in_beam)
         block = np.convolve(block, [0.25, 0.5, 0.25], mode="same")
         if not block.any():
             return
@@ -350,20 +570,8 @@ class _NeedleLayer:
     def occlude(self, power: np.ndarray) -> None:
         """A superficial occluder (air pocket / calcification) above the tip: a bright curved upper
         edge and a shadow below it that hides the tip, with soft edges (diffraction)."""
-        g = self.r.geometry
+        r = self.r
         u_tip, v_tip = self.tip_uv
-        half = self.r._occluder_half_width / g.spacing_x
-        c0, c1 = int(max(0, u_tip - half)), int(min(self.width, u_tip + half + 1))
-        if c1 <= c0:
-            return
-        cols = np.arange(c0, c1, dtype=np.float32)
-        x = (cols - u_tip) / half                                  # -1..1 across the occluder
-        top = v_tip * self.r._occluder_depth + 0.35 * half * (x * x)  # convex upper surface
-        rows = np.arange(self.height, dtype=np.float32)[:, None]
-        edge_in = np.clip((1.0 - np.abs(x)) / 0.6, 0.0, 1.0)
-        taper = edge_in * edge_in * (3.0 - 2.0 * edge_in)          # smooth penumbra
-        below = np.clip((rows - top[None, :]) / 3.0, 0.0, 1.0)
-        blocked = 1.0 - 10.0 ** (-0.1 * self.r.medium.occluder_db)
-        power[:, c0:c1] *= 1.0 - blocked * (taper[None, :] * below)
-        edge = np.exp(-0.5 * ((rows - top[None, :]) / 1.2) ** 2) * (taper ** 2)[None, :]
-        power[:, c0:c1] += (_db(16.0) * edge) * self.r._row_gain
+        half = r._occluder_half_width / r.scan_lateral_step(v_tip)
+        cast_shadow(power, r._row_gain, u_tip, v_tip * r._occluder_depth, half, 0.35 * half,
+                    r.medium.occluder_db, 16.0)

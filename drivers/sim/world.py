@@ -29,6 +29,8 @@ from pydantic import Field, model_validator
 
 from needle.config import StrictModel
 from needle.drivers.sim.axis import AxisLimits, StageAxis
+from needle.drivers.sim.scan import ProbeGeometry, ScanGeometry
+from needle.drivers.sim.structures import Structures
 from needle.drivers.types import AXES
 from needle.geometry import ImageGeometry, ProbePose, box_around
 
@@ -48,9 +50,14 @@ class ImageConfig(StrictModel):
     width_m: float = Field(0.260, gt=0, le=1.0, description="lateral field of view, m")
     depth_m: float = Field(0.150, gt=0, le=1.0, description="imaging depth, m")
     fps: float = Field(30.0, gt=0, le=1000)
+    probe: ProbeGeometry = ProbeGeometry()
 
     def geometry(self) -> ImageGeometry:
         return ImageGeometry.from_extent(self.width_px, self.height_px, self.width_m, self.depth_m)
+
+    def scan(self) -> ScanGeometry:
+        g = self.geometry()
+        return ScanGeometry(self.probe, g.width_px, g.height_px, g.spacing_x, g.spacing_z)
 
 
 class WorldConfig(StrictModel):
@@ -81,6 +88,7 @@ class WorldConfig(StrictModel):
                                    description="elevation half-width of the imaging beam, m (tip ~invisible beyond)")
     occlusions: tuple[tuple[float, float], ...] = Field(
         (), description="(t_start, t_end) intervals, s, in which an occluder shadows the tip")
+    structures: Structures = Field(Structures(), description="tissue-fixed distractors (tissue frame)")
     box_size_px: tuple[float, float] = Field((20.0, 20.0), description="ground-truth box w, h, px")
     absent_below: float = Field(0.25, ge=0, le=1, description="visibility under which the tip counts as absent")
     physics_dt: float = Field(1e-3, gt=0, le=0.01, description="internal integration step, s")
@@ -146,6 +154,7 @@ class Scene:
     occluded: bool
     needle_od: float
     beam_half_width: float
+    structures: Structures = Structures()         # tissue-fixed content, tissue frame (W - tissue_offset)
 
 
 @dataclass(frozen=True)
@@ -173,6 +182,7 @@ class World:
         self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5EED]))
         c = self.config
         self.geometry = c.image.geometry()
+        self.scan = c.image.scan()
         self.direction = needle_direction(c.case, c.insertion_angle_deg)
         self.entry = np.asarray(c.entry if c.entry is not None else
                                 default_entry(c.case, c.insertion_angle_deg, c.initial_depth,
@@ -314,18 +324,30 @@ class World:
         direction.setflags(write=False)
         return Scene(t=self.t, probe=self.probe_pose(), tissue_offset=tuple(float(v) for v in self.tissue_offset()),
                      shaft=self.shaft_points(), tip=tip, direction=direction, occluded=self.occluded(),
-                     needle_od=self.config.needle_od, beam_half_width=self.config.beam_half_width)
+                     needle_od=self.config.needle_od, beam_half_width=self.config.beam_half_width,
+                     structures=self.config.structures)
+
+    def tip_shadowed(self, tip: np.ndarray, probe: ProbePose) -> bool:
+        """Whether a tissue-fixed shadower hides the tip (>= 20 dB of shadow over it)."""
+        structures = self.config.structures
+        if not structures.shadowers:
+            return False
+        to_probe = np.asarray(self.tissue_offset()) - probe.position
+        centres = [np.asarray(body.centre) + to_probe for body in structures.shadowers]
+        return structures.shadow_attenuation_db(probe.world_to_probe(tip), centres, self.scan) >= 20.0
 
     def ground_truth(self) -> GroundTruth:
         c = self.config
         tip = self.needle_tip()
         probe = self.probe_pose()
         in_probe = probe.world_to_probe(tip)
-        u, v = self.geometry.probe_to_pixel(in_probe)
+        u, v = self.scan.probe_to_pixel(in_probe)
         in_view = 0.0 <= u <= self.geometry.width_px and 0.0 <= v <= self.geometry.height_px
+        if not self.scan.linear:
+            in_view = in_view and bool(self.scan.in_fan(in_probe[0], in_probe[2]))
         inside_tissue = self.tip_arc_length > 0 and tip[2] > 0
         visibility = float(visibility_weight(in_probe[1], c.beam_half_width))
-        if not (in_view and inside_tissue) or self.occluded():
+        if not (in_view and inside_tissue) or self.occluded() or self.tip_shadowed(tip, probe):
             visibility = 0.0
         w, h = c.box_size_px
         return GroundTruth(t=self.t, tip_world=tuple(float(x) for x in tip), tip_px=(u, v),
