@@ -28,6 +28,9 @@ STILL_VELOCITY = 5e-5   # m/s: a stop ramp is over when the axis is this slow
 SERVO_PERIOD = 0.001    # s: the drive's internal position loop rate (sim clock sub-steps)
 MAX_SYNC_AGE = 0.02     # s: a SYNC older than this is latched as if this old (a stalled mock, not a real edge)
 RAMP_MARGIN = 0.9       # stop ramps use at most this fraction of the axis' acceleration limit
+NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 129, 130
+EMCY_PDO_LENGTH, EMCY_PDO_LENGTH_EXCEEDED = 0x8210, 0x8220     # CiA 301: PDO not processed (length)
+ERROR_REGISTER_COMMUNICATION = 0x10
 
 
 class MockDrive:
@@ -59,6 +62,9 @@ class MockDrive:
         self._csp_from: Optional[float] = None     # CSP: interpolate from the previous target ...
         self._csp_to: Optional[float] = None       # ... to this one over one cycle
         self._rpdo_callbacks_added = False
+        self._sync_count = 0                       # SYNCs since OPERATIONAL (TPDO types 2..240)
+        self._sent_tpdo: dict[int, bytes] = {}     # last data of each TPDO (type 0: send on change)
+        self._pdo_length_error = False
         self.fault_code = 0
         self.faults: dict[MockFault, dict] = {}
         self._frozen: Optional[tuple[int, int]] = None
@@ -72,29 +78,69 @@ class MockDrive:
             # the master writes 0x1017; canopen would start a wall-clock heartbeat thread, the sim
             # clock produces heartbeats from SYNC time instead
             self.node._write_callbacks.remove(self.node.nmt.on_write)
+        self.node.add_write_callback(self._on_sdo_write)
         network.subscribe(0, self._on_nmt)
+
+    def _on_sdo_write(self, index, subindex, od, data) -> None:
+        """CiA 402: the state machine follows the controlword however it arrives, in any NMT state
+        (PDOs need OPERATIONAL, an SDO write does not); 0x6061 shows the mode 0x6060 selects."""
+        with self.lock:
+            if index == ds.CONTROLWORD:
+                cw = od.decode_raw(data)
+                self._state_machine(cw)
+                self._last_cw = cw
+            elif index == ds.MODES_OF_OPERATION:
+                self._store(ds.MODES_DISPLAY, od.decode_raw(data))
 
     def boot(self) -> None:
         """Power-on: boot-up message, PRE-OPERATIONAL, SWITCH ON DISABLED."""
         with self.lock:
             self.node.network.send_message(0x700 + self.node.id, [0])
             self.node.nmt._state = 127
+            self._last_heartbeat = None
             if not self.simulated:
                 self.node.nmt.start_heartbeat(self._param(ds.HEARTBEAT_PRODUCER_TIME))
             self.state = ds.SWITCH_ON_DISABLED
+            self._store(ds.MODES_DISPLAY, self._param(ds.MODES_OF_OPERATION))
+            self._store(ds.STATUSWORD, self._statusword())
             self._note("boot")
 
     def _on_nmt(self, can_id, data, timestamp) -> None:
         with self.lock:
+            if len(data) == 2 and data[1] in (0, self.node.id) and data[0] in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+                self._reset(communication_only=data[0] == NMT_RESET_COMMUNICATION)
+                return
             if self.node.nmt.state == "OPERATIONAL" and not self._pdo_ready:
                 self._load_pdo_maps()
             elif self.node.nmt.state != "OPERATIONAL":
                 self._pdo_ready = False
 
+    def _reset(self, communication_only: bool) -> None:
+        """CiA 301 NMT reset: the object dictionary back to its defaults (reset communication: the
+        communication objects 0x1000-0x1FFF only), drive de-energised (SWITCH ON DISABLED), then the
+        boot-up message and PRE-OPERATIONAL with the default heartbeat time."""
+        self.node.nmt.stop_heartbeat()
+        for index in list(self.node.data_store):
+            if not communication_only or 0x1000 <= index <= 0x1FFF:
+                del self.node.data_store[index]
+        if not communication_only:
+            self._offset_counts = 0
+        self._pending, self._delayed, self._last_cw, self._sync_count = {}, [], 0, 0
+        self._ramp = self._pp_target = self._csp_to = None
+        self._homing = self._homing_attained = self._homing_error = False
+        self.fault_code = 0
+        self._pdo_ready = False
+        if self.state != ds.SWITCH_ON_DISABLED:
+            self._enter(ds.SWITCH_ON_DISABLED)
+        self._note("NMT reset" + (" communication" if communication_only else ""))
+        self.boot()
+
     def _load_pdo_maps(self) -> None:
         """PDO layout as configured (by the master's SDO writes, else the EDS defaults)."""
         self.node.rpdo.read(from_od=False)
         self.node.tpdo.read(from_od=False)
+        self._sync_count = 0
+        self._sent_tpdo = {}
         if not self._rpdo_callbacks_added:
             for pdo in self.node.rpdo.map.values():
                 pdo.add_callback(self._on_rpdo)
@@ -105,6 +151,24 @@ class MockDrive:
         with self.lock:
             if MockFault.DROP_RPDO in self.faults:
                 return
+            expected = sum(var.length for var in pdo.map) // 8
+            if len(pdo.data) != expected:
+                # CiA 301: a PDO of the wrong length is not processed; EMCY 0x8210 (too short) or
+                # 0x8220 (too long), communication error in the error register
+                self._pdo_length_error = True
+                register = ds.ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION | self._param(0x1001)
+                self._store(0x1001, register)
+                self.node.emcy.send(EMCY_PDO_LENGTH if len(pdo.data) < expected else EMCY_PDO_LENGTH_EXCEEDED,
+                                    register)
+                self._note(f"RPDO 0x{pdo.cob_id:X} of {len(pdo.data)} bytes (expected {expected}) not processed")
+                return
+            if self._pdo_length_error:        # the communication error is gone
+                self._pdo_length_error = False
+                register = self._param(0x1001) & ~ERROR_REGISTER_COMMUNICATION
+                register = 0 if register == ds.ERROR_REGISTER_GENERIC and not self.fault_code else register
+                self._store(0x1001, register)
+                if not self.fault_code:
+                    self.node.emcy.reset(register)
             for var in pdo.map:
                 if var.length:
                     self._pending[(var.index, var.subindex)] = bytes(var.get_data())
@@ -205,6 +269,7 @@ class MockDrive:
                 new_state = ds.SWITCH_ON_DISABLED
                 self.fault_code = 0
                 self._store(ds.ERROR_CODE, 0)
+                self._store(0x1001, 0)
                 self.node.emcy.reset()
         elif state == ds.FAULT_REACTION_ACTIVE:
             pass
@@ -213,7 +278,9 @@ class MockDrive:
         elif state == ds.SWITCH_ON_DISABLED:
             new_state = ds.READY_TO_SWITCH_ON if shutdown else state
         elif state == ds.READY_TO_SWITCH_ON:
-            new_state = (ds.SWITCHED_ON if switch_on else ds.SWITCH_ON_DISABLED if quick_stop else state)
+            # enable operation from READY TO SWITCH ON is transition 3 then 4
+            new_state = (ds.SWITCHED_ON if switch_on else ds.OPERATION_ENABLED if enable
+                         else ds.SWITCH_ON_DISABLED if quick_stop else state)
         elif state == ds.SWITCHED_ON:
             new_state = (ds.OPERATION_ENABLED if enable else ds.READY_TO_SWITCH_ON if shutdown
                          else ds.SWITCH_ON_DISABLED if quick_stop else state)
@@ -231,6 +298,7 @@ class MockDrive:
 
     def _enter(self, state: str) -> None:
         old, self.state = self.state, state
+        self._store(ds.STATUSWORD, self._statusword())
         if state in (ds.QUICK_STOP_ACTIVE, ds.FAULT_REACTION_ACTIVE):
             self._ramp = [self.axis.position, self.axis.velocity]
         if state == ds.OPERATION_ENABLED:
@@ -305,6 +373,7 @@ class MockDrive:
         return self._param(ds.COMMUNICATION_CYCLE_PERIOD) * 1e-6
 
     def _fault(self, code: int, register: int, data: bytes = b"") -> None:
+        register |= ds.ERROR_REGISTER_GENERIC      # CiA 301: bit 0 is set whenever any error is
         self.fault_code = code
         self._store(ds.ERROR_CODE, code)
         self._store(0x1001, register)
@@ -366,14 +435,27 @@ class MockDrive:
         self._store(ds.FOLLOWING_ERROR_ACTUAL, self.config.to_counts(self.axis.following_error))
         self._store(0x6062, self.config.to_counts(self.axis.state.setpoint) + self._offset_counts)
         self._store(ds.SYNC_COUNTER_ECHO, counter)
+        self._sync_count += 1
         frames = []
         for pdo in self.node.tpdo.map.values():
-            if not pdo.enabled or pdo.trans_type is None or pdo.trans_type > 240:
+            kind = pdo.trans_type
+            if not pdo.enabled or kind is None:
                 continue
             for var in pdo.map:
                 if var.length:
                     var.set_data(self.node.get_data(var.index, var.subindex))
-            frames.append((pdo.cob_id, bytes(pdo.data)))
+            data = bytes(pdo.data)
+            if 1 <= kind <= 240:       # synchronous: every kind-th SYNC
+                due = self._sync_count % kind == 0
+            elif kind == 0 or kind >= 254:
+                # acyclic synchronous / event-driven: when the data changed (the mock samples its
+                # actual values at the SYNC only, so an event-driven TPDO goes out at the SYNC after a change)
+                due = data != self._sent_tpdo.get(pdo.cob_id)
+            else:                      # 252/253: on remote request only
+                due = False
+            if due:
+                self._sent_tpdo[pdo.cob_id] = data
+                frames.append((pdo.cob_id, data))
         if MockFault.DROP_TPDO in self.faults:
             return
         network = self.node.network
