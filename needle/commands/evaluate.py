@@ -1,4 +1,5 @@
-"""needle eval: run trackers over a dataset split and write metrics.json, tables and plots."""
+"""needle eval: run trackers over a dataset split and write metrics.json, tables, plots and the per-frame
+predictions (GOT-10k results layout)."""
 from __future__ import annotations
 
 import argparse
@@ -21,59 +22,60 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "v3/v4 baselines when present")
     parser.add_argument("--ablation", type=Path, default=None, metavar="DIR",
                         help="evaluate every checkpoint *.pt in DIR (the Table III ablation set)")
+    parser.add_argument("--coast", action="store_true",
+                        help="let the learned trackers coast on their recent motion while confidence is low "
+                             "(bounded, then 'lost'); off by default so the figures are the model's own. "
+                             "metrics.json and the tables record the setting")
     parser.add_argument("--max-sequences", type=int, default=None, metavar="N", help="evaluate the first N only")
     add_checkpoint(parser)
     add_out(parser, required=True)
     add_json(parser)
 
 
-def _model_factory(checkpoint: Path | None):
-    from needle.perception.shipped import default_checkpoint
-    from needle.perception.tracker import Tracker
+def tracker_choices(specs: list[str] | None, checkpoint: Path | None, ablation: Path | None,
+                    coast: bool = False) -> dict:
+    """name -> TrackerChoice for the --tracker / --ablation arguments."""
+    from needle.perception.evaluation.predictions import check_tracker_label
+    from needle.perception.evaluation.trackers import model_choice, ncc_choice
+    from needle.perception.tracker import TrackerConfig
 
-    path = checkpoint or default_checkpoint()
-    if not Path(path).is_file():
-        raise UserError(f"checkpoint {path} not found (train one with 'needle train' or pass --checkpoint FILE)")
-    Tracker.from_checkpoint(path)   # fail early on a bad file, before any sequence runs
-    return lambda: Tracker.from_checkpoint(path)
-
-
-def tracker_factories(specs: list[str] | None, checkpoint: Path | None, ablation: Path | None) -> dict:
-    from needle.perception.baselines.ncc import NCCTracker
-
-    factories = {}
+    config = TrackerConfig(coast=coast)
+    choices = {}
     if ablation is not None:
         files = sorted(Path(ablation).glob("*.pt"))
         if not files:
             raise UserError(f"--ablation {ablation}: no *.pt checkpoints in that folder")
         for path in files:
-            factories[path.stem] = _model_factory(path)
-        return factories
+            choices[path.stem] = model_choice(check_tracker_label(path.stem), path, config)
+        return choices
     explicit = specs is not None
     for spec in specs or DEFAULT_TRACKERS:
         name, _, file = spec.partition("=")
+        check_tracker_label(name)
         if file:
-            factories[name] = _model_factory(Path(file))
+            choices[name] = model_choice(name, Path(file), config)
         elif name == "ncc":
-            factories[name] = NCCTracker
+            choices[name] = ncc_choice(name)
         elif name == "mambaxctrack":
-            factories[name] = _model_factory(checkpoint)
+            choices[name] = model_choice(name, checkpoint, config)
         else:
             raise UserError(f"--tracker {spec}: unknown tracker (use ncc, mambaxctrack or LABEL=CHECKPOINT)")
     if not explicit:
         from needle.perception.shipped import shipped_baselines
 
         for label, path in shipped_baselines().items():
-            factories[label] = _model_factory(path)
-    return factories
+            choices[label] = model_choice(label, path, config)
+    return choices
 
 
 def main(args: argparse.Namespace) -> int:
     from needle.perception.datasets.got10k import load_dataset
-    from needle.perception.evaluation.report import all_tables, plot_curves, to_json, write_json
     from needle.perception.evaluation.grouping import resolve_groups
     from needle.perception.evaluation.predictions import write_predictions
+    from needle.perception.evaluation.report import (all_tables, plot_curves, plot_reliability_diagram, to_json,
+                                                     write_json)
     from needle.perception.evaluation.runner import evaluate
+    from needle.perception.evaluation.trackers import check_frames
 
     split = args.split
     if split is None and (Path(args.data) / "test.txt").is_file():
@@ -81,33 +83,39 @@ def main(args: argparse.Namespace) -> int:
     sequences = load_dataset(args.data, split)
     if args.max_sequences:
         sequences = sequences[: args.max_sequences]
-    factories = tracker_factories(args.tracker, args.checkpoint, args.ablation)
+    choices = tracker_choices(args.tracker, args.checkpoint, args.ablation, coast=args.coast)
+    for choice in choices.values():
+        check_frames(choice, sequences)
     out = prepare_out(args.out)
     grouping = resolve_groups(sequences)
     if grouping.note():
         print(f"needle eval: {grouping.note()}", file=sys.stderr)
 
     from tqdm import tqdm
-    bar = tqdm(total=len(sequences) * len(factories), unit="seq", disable=args.json, dynamic_ncols=True)
+    bar = tqdm(total=len(sequences) * len(choices), unit="seq", disable=args.json, dynamic_ncols=True)
 
     def progress(tracker: str, sequence: str) -> None:
         bar.set_description(f"{tracker} {sequence}")
         bar.update(1)
 
-    results = evaluate(factories, sequences, progress, grouping)
+    results = evaluate({name: c.factory for name, c in choices.items()}, sequences, progress, grouping)
     bar.close()
+    settings = {name: c.settings for name, c in choices.items()}
     predictions = write_predictions(out, results)
     payload = to_json(results, {"data": str(args.data), "split": split or "all", "sequences": len(sequences),
-                                "grouping": grouping.to_json(),
-                                "predictions": str(predictions.relative_to(out))})
+                                "coast": args.coast, "grouping": grouping.to_json(),
+                                "predictions": str(predictions.relative_to(out))}, settings)
     write_json(out / "metrics.json", payload)
     plot_curves(results, out)
-    tables = all_tables(results, ablation=args.ablation is not None)
+    plot_reliability_diagram(results, out)
+    tables = all_tables(results, ablation=args.ablation is not None, settings=settings)
     (out / "tables.txt").write_text(tables + "\n")
     if args.json:
-        emit_json({name: t["overall"] | {"fps": t["fps"]} for name, t in payload["trackers"].items()})
+        emit_json({name: t["overall"] | {"fps": t["fps"], "coast": t["settings"].get("coast"),
+                                         "ece": (t["confidence"] or {}).get("ece")}
+                   for name, t in payload["trackers"].items()})
     else:
         print(tables)
-        print(f"\nwrote {out / 'metrics.json'}, tables.txt, success.png, precision.png and the per-frame "
-              f"predictions under {predictions} (GOT-10k results layout)")
+        print(f"\nwrote {out / 'metrics.json'}, tables.txt, success.png, precision.png, reliability.png and the "
+              f"per-frame predictions under {predictions} (GOT-10k results layout)")
     return 0

@@ -15,11 +15,13 @@ CASE_TITLES = {"in_plane_static": "In-plane (static)", "in_plane_moving": "In-pl
                "out_of_plane": "Out-of-plane", "all": "All"}
 
 
-def to_json(results: dict[str, TrackerResult], info: dict) -> dict:
-    """Fractions (0..1) and mm, as DESIGN.md §5 asks; per-frame arrays left out."""
+def to_json(results: dict[str, TrackerResult], info: dict, settings: dict[str, dict] | None = None) -> dict:
+    """Fractions (0..1) and mm, as DESIGN.md §5 asks; per-frame arrays left out. `settings`: per tracker,
+    how it was run (coasting, re-detection, calibration, checkpoint)."""
     payload = {"info": info, "trackers": {}}
     for name, result in results.items():
         payload["trackers"][name] = {
+            "settings": (settings or {}).get(name, {}),
             "fps": result.fps,
             "overall": result.overall.summary(),
             "overall_pooled": result.overall_pooled.summary(),
@@ -28,6 +30,8 @@ def to_json(results: dict[str, TrackerResult], info: dict) -> dict:
             "per_medium": {k: v.summary() for k, v in result.per_medium.items()},
             "per_category": {k: v.summary() for k, v in result.per_category.items()},
             "per_sequence": {k: v.summary() for k, v in result.per_sequence.items()},
+            "confidence": result.reliability.to_json() if result.reliability else None,
+            "statuses": _status_fractions(result) if (settings or {}).get(name, {}).get("reports_status", True) else None,
             "curves": {"success": list(result.overall.success_curve),
                        "precision": list(result.overall.precision_curve),
                        "norm_precision": list(result.overall.norm_precision_curve)},
@@ -39,6 +43,14 @@ def write_json(path: Path, payload: dict) -> None:
     """Strict JSON: undefined values (e.g. no invisible frames) are written as null, not NaN. Written
     through a temporary file and a rename, so a reader never sees half a file."""
     write_text_atomic(path, json.dumps(_finite(payload), indent=2, allow_nan=False) + "\n")
+
+
+def _status_fractions(result: TrackerResult) -> dict | None:
+    """Per status (tracking, low, coasting, lost, redetected): frames and fraction of scored frames."""
+    total = sum(result.statuses.values())
+    if not total:
+        return None
+    return {status: {"frames": n, "fraction": n / total} for status, n in sorted(result.statuses.items())}
 
 
 def _sequence_mean_mm(result: TrackerResult) -> float | None:
@@ -56,6 +68,8 @@ def _finite(value):
         return float(value) if np.isfinite(value) else None
     if isinstance(value, np.integer):
         return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
     return value
 
 
@@ -169,11 +183,74 @@ def table_three(results: dict[str, TrackerResult]) -> str:
             + _table(header, rows))
 
 
-def all_tables(results: dict[str, TrackerResult], ablation: bool = False) -> str:
-    tables = [table_one(results), table_two(results), table_invisible(results), table_aggregation(results)]
+STATUS_COLUMNS = ("low", "coasting", "lost", "redetected")
+
+
+def table_confidence(results: dict[str, TrackerResult], settings: dict[str, dict] | None = None) -> str:
+    """ECE of the (calibrated) confidence and of the raw score, the fraction of frames that are correct
+    by the calibration's definition, and how often the tracker reported each non-tracking status."""
+    header = ["Method", "frames", "correct", "ECE", "ECE raw"] + list(STATUS_COLUMNS)
+    rows, definition = [], None
+    for name, r in results.items():
+        rel = r.reliability
+        definition = definition or (rel.definition() if rel else None)
+        reports = (settings or {}).get(name, {}).get("reports_status", True)
+        fractions = (_status_fractions(r) or {}) if reports else {}
+        statuses = [(_pct(fractions[s]["fraction"]) if s in fractions else "  0.0") if fractions else "-"
+                    for s in STATUS_COLUMNS]
+        rows.append([name, str(rel.frames), _pct(rel.fraction_correct), f"{rel.ece:.3f}",
+                     "-" if rel.ece_raw is None else f"{rel.ece_raw:.3f}"] + statuses)
+    return ("Confidence: expected calibration error (0 = calibrated) and status of scored frames (%); "
+            f"{definition}\n" + _table(header, rows))
+
+
+def settings_line(settings: dict[str, dict]) -> str:
+    """How each tracker was run, in words: the first thing a reader of the tables needs."""
+    parts = []
+    for name, s in settings.items():
+        if s.get("kind") == "ncc":
+            parts.append(f"{name}: template matching, no coasting, no re-detection")
+            continue
+        coast = "coasting ON (--coast)" if s.get("coast") else "coasting off (--coast turns it on)"
+        redetect = "re-detection on" if s.get("redetect") else "re-detection off"
+        calibration = s.get("calibration", "identity")
+        confidence = ("raw confidence (checkpoint has no calibration)" if calibration == "identity"
+                      else f"{calibration}-calibrated confidence")
+        parts.append(f"{name}: {coast}, {redetect}, {confidence}, low below {s.get('low_confidence', '-')}")
+    return "Settings: " + "; ".join(parts)
+
+
+def all_tables(results: dict[str, TrackerResult], ablation: bool = False, settings: dict[str, dict] | None = None) -> str:
+    tables = [table_one(results), table_two(results), table_invisible(results), table_aggregation(results),
+              table_confidence(results, settings)]
     if ablation:
         tables.insert(0, table_three(results))
+    if settings:
+        tables.insert(0, settings_line(settings))
     return "\n\n".join(tables)
+
+
+def plot_reliability_diagram(results: dict[str, TrackerResult], out_dir: Path) -> Path:
+    """reliability.png: fraction correct against confidence per bin, per tracker (and its raw score)."""
+    from needle.perception.calibration import plot_reliability
+
+    tables = {}
+    for name, result in results.items():
+        rel = result.reliability
+        if rel is None or rel.frames == 0:
+            continue
+        if rel.uncalibrated:
+            tables[f"{name} (uncalibrated)"] = rel.table
+        elif rel.table_raw is not None:
+            tables[f"{name} raw"] = rel.table_raw
+            tables[f"{name} calibrated"] = rel.table
+        else:
+            tables[name] = rel.table
+    path = out_dir / "reliability.png"
+    if tables:
+        within = next(iter(results.values())).reliability.correct_within_mm
+        plot_reliability(tables, path, title=f"Reliability (correct: tip within {within:g} mm)")
+    return path
 
 
 def plot_curves(results: dict[str, TrackerResult], out_dir: Path) -> list[Path]:

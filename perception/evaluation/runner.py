@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
@@ -11,7 +12,9 @@ import numpy as np
 from needle.drivers.types import Frame
 from needle.geometry import ImageGeometry
 from needle.perception.datasets.got10k import Sequence
+from needle.perception.calibration import CORRECT_WITHIN_MM
 from needle.perception.evaluation.grouping import Grouping, resolve_groups
+from needle.perception.evaluation.reliability import Reliability, reliability_of
 from needle.perception.evaluation.metrics import Scores, mean_scores, score
 from needle.perception.types import TipTracker
 
@@ -45,6 +48,8 @@ class TrackerResult:
     per_category: dict[str, Scores] = field(default_factory=dict)
     per_medium: dict[str, Scores] = field(default_factory=dict)
     invisible: Scores | None = None
+    reliability: Reliability | None = None
+    statuses: dict[str, int] = field(default_factory=dict)   # scored frames per status, when reported
 
     @property
     def fps(self) -> float:
@@ -100,9 +105,12 @@ def _optional_float(value) -> float:
 
 
 def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence],
-               grouping: Grouping | None = None) -> TrackerResult:
+               grouping: Grouping | None = None, correct_within_mm: float = CORRECT_WITHIN_MM) -> TrackerResult:
     grouping = grouping or resolve_groups(list(sequences.values()))
     result = TrackerResult(name=name, runs=runs)
+    result.reliability = reliability_of(runs, sequences, correct_within_mm)
+    if runs and all(run.statuses is not None for run in runs):
+        result.statuses = dict(Counter(status for run in runs for status in run.statuses[1:]))
     by_category: dict[str, list[Scores]] = {}
     by_medium: dict[str, list[Scores]] = {}
     invisible = []
@@ -137,9 +145,13 @@ def evaluate(trackers: dict[str, TrackerFactory], sequences: list[Sequence],
     results = {}
     for name, factory in trackers.items():
         runs = []
+        within_mm = CORRECT_WITHIN_MM
         for sequence in sequences:
             if progress:
                 progress(name, sequence.name)
-            runs.append(run_sequence(factory(), sequence))
-        results[name] = score_runs(name, runs, by_name, grouping)
+            tracker = factory()
+            # "correct" is what the tracker's own calibration estimates the probability of
+            within_mm = getattr(getattr(tracker, "calibration", None), "correct_within_mm", within_mm)
+            runs.append(run_sequence(tracker, sequence))
+        results[name] = score_runs(name, runs, by_name, grouping, within_mm)
     return results
