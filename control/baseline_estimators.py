@@ -59,7 +59,9 @@ class OpenLoopEstimator(_EncoderBased):
         self._ready()
         tip, velocity = self._kinematic(t)
         sigma = self.cfg.encoder_position_sigma
-        return StateEstimate(t, tip, velocity, np.eye(3) * sigma ** 2, TrackingStatus.TRACKING)
+        # it believes itself: every depth counts as confirmed
+        return StateEstimate(t, tip, velocity, np.eye(3) * sigma ** 2, TrackingStatus.TRACKING,
+                             confirmed_depth=self.encoders.at("needle", t)[0])
 
     def status(self, t: float) -> TrackingStatus:
         return TrackingStatus.TRACKING
@@ -72,6 +74,7 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._velocity = np.zeros(3)
         self._t_seen = -math.inf
         self._misses = 0
+        self._depth_seen: float | None = None
 
     def add_observation(self, obs, now: float | None = None) -> ObservationResult:
         self._ready()
@@ -84,6 +87,7 @@ class TrackerOnlyEstimator(_EncoderBased):
         if self._tip is not None and obs.t_acquired > self._t_seen:
             self._velocity = (tip - self._tip) / (obs.t_acquired - self._t_seen)
         self._tip, self._t_seen, self._misses = tip, obs.t_acquired, 0
+        self._depth_seen = self.encoders.at("needle", obs.t_acquired)[0]
         return ObservationResult(Outcome.ACCEPTED)
 
     def estimate(self, t: float) -> StateEstimate:
@@ -94,7 +98,8 @@ class TrackerOnlyEstimator(_EncoderBased):
         pixel = self.cfg.pixel_sigma * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)
         slice_sigma = self.imaging.slice_thickness / math.sqrt(12.0)
         covariance = np.diag([pixel ** 2, slice_sigma ** 2, pixel ** 2])
-        return StateEstimate(t, self._tip.copy(), self._velocity.copy(), covariance, self.status(t))
+        return StateEstimate(t, self._tip.copy(), self._velocity.copy(), covariance, self.status(t),
+                             confirmed_depth=self._depth_seen)
 
     def status(self, t: float) -> TrackingStatus:
         if self._tip is None or self._misses >= self.cfg.lost_after_misses:

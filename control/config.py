@@ -15,6 +15,11 @@ from needle.config import StrictModel
 
 Vector3 = tuple[float, float, float]
 
+# Insertion speeds the control layer accepts, m/s: the one source of the range (the scenario schema
+# bounds `insertion.speed` with it too).
+INSERTION_SPEED_MIN = 0.4e-3
+INSERTION_SPEED_MAX = 5e-3
+
 
 class NeedleKinematics(StrictModel):
     """The needle stage inserts along `direction` (a unit vector in W) from `entry_point`:
@@ -132,7 +137,7 @@ class TrajectoryConfig(StrictModel):
 
 class SupervisorConfig(StrictModel):
     insertion_speed: float = Field(0.003, gt=0, description="the scenario's insertion speed, m/s")
-    insertion_speed_range: tuple[float, float] = Field((0.0005, 0.005),
+    insertion_speed_range: tuple[float, float] = Field((INSERTION_SPEED_MIN, INSERTION_SPEED_MAX),
                                                        description="allowed insertion speeds, m/s")
     approach_speed: float = Field(0.005, gt=0, description="m/s")
     approach_depth: Optional[float] = Field(None, ge=0,
@@ -151,6 +156,13 @@ class SupervisorConfig(StrictModel):
     lost_timeout: float = Field(0.3, gt=0,
                                 description="the needle never advances once tracking is lost this long, s")
     search_timeout: float = Field(10.0, gt=0, description="search this long, then fault, s")
+    blind_advance: float = Field(1e-3, ge=0,
+                                 description="the needle advances at most this far past the depth the last confirmed "
+                                             "tip observation accounts for; then it stops and the probe searches, m")
+    follow_margin: float = Field(0.5, ge=0, lt=1,
+                                 description="the tip counts as followable while the probe can bring it within this "
+                                             "fraction of the slice half-width of the imaging plane (and inside the "
+                                             "image); past that the insertion stops (TIP_UNREACHABLE)")
     search_amplitude: Vector3 = Field((4e-3, 4e-3, 0.0),
                                       description="largest sweep around the predicted tip (lateral, elevation, -), m")
     search_period: float = Field(2.0, gt=0, description="one elevation sweep, s")
@@ -169,6 +181,31 @@ class SupervisorConfig(StrictModel):
         return self
 
 
+class PlausibilityConfig(StrictModel):
+    """Where the tip can be, from the encoder and the needle's calibration alone: a tube around the
+    calibrated insertion axis between the depth the tip may trail the stage by and the encoder depth.
+    An observation outside it is not the tip, whatever the tracker's confidence."""
+
+    max_curvature: float = Field(1.5, ge=0, description="largest bevel-bending curvature of the needle, 1/m "
+                                                        "(tip deflection <= curvature * depth^2 / 2)")
+    calibration_tolerance: float = Field(3e-3, ge=0,
+                                         description="error of the needle-base registration (entry point), m")
+    axial_shortfall: float = Field(0.08, ge=0, lt=1,
+                                   description="fraction of the insertion depth the tip may trail the stage by "
+                                               "(tissue compression, shaft friction), beyond the modelled lag")
+    slip_allowance: float = Field(5e-4, ge=0, description="largest stick-slip deficit of the tip, m")
+    confirm_observations: int = Field(4, ge=1, le=100,
+                                      description="consecutive consistent observations that confirm a tip after a "
+                                                  "loss (or at the start); only a confirmed tip is fused and lets "
+                                                  "the needle advance")
+    consistency_tolerance: float = Field(5e-4, gt=0,
+                                         description="two observations of the tip may differ from the needle's "
+                                                     "own motion by this much (tracker noise), m")
+    progress_drift: float = Field(0.04, ge=0, lt=1,
+                                  description="fraction of the travel by which the tip's along-path offset may "
+                                              "fall behind during tracking (axial loss) before it counts as blind")
+
+
 class SafetyConfig(StrictModel):
     encoder_timeout: float = Field(0.05, gt=0, description="encoder older than this -> fault, s")
     frame_timeout: float = Field(0.2, gt=0, description="no frame for this long while imaging is needed -> fault, s")
@@ -185,6 +222,7 @@ class ControlConfig(StrictModel):
     mpc: MPCConfig = MPCConfig()
     trajectory: TrajectoryConfig = TrajectoryConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
+    plausibility: PlausibilityConfig = PlausibilityConfig()
     safety: SafetyConfig = SafetyConfig()
 
     @model_validator(mode="after")

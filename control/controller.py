@@ -56,7 +56,7 @@ class ControlLoop:
         else:
             from needle.control.baseline_estimators import ESTIMATORS
             self.estimator = ESTIMATORS[estimator](config, geometry, self._emit)
-        self.supervisor = Supervisor(config, self._emit)
+        self.supervisor = Supervisor(config, self._emit, geometry)
         self.mpc = mpc if mpc is not None else NeedleProbeMPC(config, self._emit)
         self.trajectory = TrajectoryGenerator(config, self._emit)
         self.safety = SafetyMonitor(config, self._emit)

@@ -18,6 +18,17 @@ Measurements
   slice thickness instead, which honestly reports that the estimator does not know y, and the
   supervisor then holds the needle and searches.
 
+Trust: an observation is fused only if it can be the tip (control/plausibility.py: inside the region
+the encoder depth, the calibrated axis and the bending bound allow, and not in a plane the predicted
+tip is out of), passes the chi-square gate, and belongs to a confirmed track. After a loss (and at
+the start) the tip counts as found only after `confirm_observations` consecutive observations that
+agree with each other and with the needle's motion; until then nothing is fused and the status stays
+LOST. Every confirmed observation says which needle depth it accounts for (`confirmed_depth`): its
+encoder depth, less how far its along-path offset has fallen behind the track's (a detection stuck
+on a fixed point falls behind one millimetre per millimetre of insertion). The supervisor lets the
+needle advance at most `supervisor.blind_advance` past that depth; an observation that has fallen
+behind by more is rejected (NO_PROGRESS). Rejections are events with their reason.
+
 Latency: each observation is applied at its acquisition time. Accepted, gated and missed
 observations are kept (with the filter state after each) for `max_observation_age`; a late one is
 inserted in time order and the ones after it are replayed from the state before it, so the result
@@ -26,6 +37,7 @@ equals what an on-time arrival would have produced. Older observations are dropp
 from __future__ import annotations
 
 import bisect
+from collections import deque
 from dataclasses import dataclass, replace
 from enum import Enum
 from typing import Callable, Optional
@@ -41,7 +53,8 @@ from needle.perception.types import TipObservation
 
 from needle.control.config import ControlConfig
 from needle.control.encoder_history import EncoderHistory, EncoderSample
-from needle.control.model import ImagingModel, NeedleModel
+from needle.control.model import AxialLag, ImagingModel, NeedleModel
+from needle.control.plausibility import Rejection, TipRegion, out_of_plane
 from needle.control.types import StateEstimate, TrackingStatus
 
 SOURCE = "control.estimator"
@@ -51,6 +64,8 @@ _P, _V, _B = slice(0, 3), slice(3, 6), slice(6, 9)
 class Outcome(str, Enum):
     ACCEPTED = "accepted"
     GATED = "gated"          # failed the chi-square gate
+    IMPLAUSIBLE = "implausible"  # cannot be the tip (kinematics, elevation, no progress with the needle)
+    CANDIDATE = "candidate"  # plausible, but the tip is not confirmed yet: not fused
     MISS = "miss"            # confidence below min_confidence: the tracker did not see the tip
     STALE = "stale"          # older than max_observation_age: dropped
     NO_ENCODER = "no_encoder"  # no probe/needle encoder yet to place it in W
@@ -61,6 +76,7 @@ class ObservationResult:
     outcome: Outcome
     mahalanobis2: float = float("nan")
     replayed: int = 0        # how many later observations were replayed after this one
+    rejection: Optional[Rejection] = None
 
 
 @dataclass(frozen=True)
@@ -72,6 +88,18 @@ class _FilterState:
     misses: int = 0
     last_accept: float = float("-inf")
     lost_widened: bool = False
+    confirmed: bool = False              # the track is confirmed (observations are fused)
+    streak: int = 0                      # consecutive consistent candidates while not confirmed
+    candidate: Optional[tuple] = None    # (depth, lag, point in W) of the last candidate
+    candidate_offset: Optional[float] = None  # mean along-path offset of the candidates in the streak, m
+    offset: Optional[float] = None       # smoothed along-path offset of the confirmed track, m
+    offset_ref: Optional[float] = None   # the track's reference offset (follows slowly, in travel), m
+    ref_depth: float = 0.0               # needle depth at which offset_ref was last updated, m
+    confirmed_depth: Optional[float] = None  # needle depth the last confirmed observation accounts for, m
+
+
+OFFSET_SMOOTHING = 0.2      # weight of a new observation in the smoothed along-path offset
+REFERENCE_TRAVEL = 3e-3     # m of needle travel over which the track's reference offset follows the smoothed one
 
 
 @dataclass(frozen=True)
@@ -92,6 +120,12 @@ class TipEstimator:
         self.encoders = EncoderHistory(self.cfg.encoder_history)
         self.on_event = on_event
         self.gate = float(chi2.ppf(self.cfg.gate_probability, df=2))
+        self.pcfg = config.plausibility
+        self.region = TipRegion(config)
+        self.blind_advance = config.supervisor.blind_advance
+        self._lag = AxialLag(config.needle.axial_lag_time)
+        self._lag_t: deque = deque()
+        self._lag_v: deque = deque()
         self._base: Optional[_FilterState] = None
         self._log: list[_Logged] = []
         self._log_times: list[float] = []
@@ -104,10 +138,24 @@ class TipEstimator:
         self._H_img[0, 0] = self._H_img[1, 1] = self._H_img[2, 2] = 1.0
         self._var_slice = self.imaging.slice_thickness ** 2 / 12.0
         self._transitions: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._rejections: dict[int, Rejection] = {}   # why _apply rejected an observation (for its event)
+        self._was_confirmed = False
 
     # ----------------------------------------------------------------- inputs
     def add_encoder(self, sample: EncoderSample) -> None:
         self.encoders.add(sample)
+        if sample.axis == "needle" and (not self._lag_t or sample.t > self._lag_t[-1]):
+            self._lag_t.append(float(sample.t))
+            self._lag_v.append(self._lag.update(float(sample.t), float(sample.velocity)))
+            while len(self._lag_t) > 2 and self._lag_t[1] < sample.t - self.cfg.encoder_history:
+                self._lag_t.popleft()
+                self._lag_v.popleft()
+
+    def lag_at(self, t: float) -> float:
+        """The modelled compression lag at time t (from the needle encoder's velocity), m."""
+        if not self._lag_t:
+            return 0.0
+        return float(np.interp(t, self._lag_t, self._lag_v))
 
     def add_observation(self, obs: TipObservation, now: float | None = None) -> ObservationResult:
         """Apply `obs` at its acquisition time. `now` is the arrival time (default t_acquired + latency)."""
@@ -138,7 +186,19 @@ class TipEstimator:
             self._emit(Event(now, SOURCE, "OBSERVATION_GATED",
                              f"tip observation at {obs.t_acquired:.3f} s rejected (Mahalanobis^2 {d2:.1f} > "
                              f"gate {self.gate:.1f})", Severity.WARNING, {"mahalanobis2": d2}))
-        return ObservationResult(outcome, d2, len(later))
+        rejection = self._rejections.pop(id(obs), None)
+        if outcome is Outcome.IMPLAUSIBLE and rejection is not None:
+            self._emit(Event(now, SOURCE, "OBSERVATION_IMPLAUSIBLE",
+                             f"tip observation at {obs.t_acquired:.3f} s (confidence {obs.confidence:.2f}) rejected: "
+                             f"{rejection.reason}", Severity.WARNING,
+                             {"check": rejection.code, "excess_m": rejection.distance, "confidence": obs.confidence}))
+        if state.confirmed and not self._was_confirmed:
+            self._emit(Event(now, SOURCE, "TIP_CONFIRMED",
+                             f"tip confirmed by {self.pcfg.confirm_observations} consistent observations "
+                             f"(at {obs.t_acquired:.3f} s)", Severity.INFO))
+        self._was_confirmed = state.confirmed
+        self._rejections.clear()
+        return ObservationResult(outcome, d2, len(later), rejection)
 
     # ---------------------------------------------------------------- outputs
     def estimate(self, t: float) -> StateEstimate:
@@ -151,7 +211,8 @@ class TipEstimator:
         status = self._status(state, t)
         return StateEstimate(t=t, tip_position=state.x[_P].copy(), tip_velocity=state.x[_V].copy(),
                              covariance=state.P[_P, _P].copy(), status=status,
-                             kinematic_offset=state.x[_B].copy())
+                             kinematic_offset=state.x[_B].copy(),
+                             confirmed_depth=state.confirmed_depth)
 
     def status(self, t: float) -> TrackingStatus:
         return self._status(self._latest_state(t), t)
@@ -232,7 +293,10 @@ class TipEstimator:
 
     def _apply(self, state: _FilterState, obs: TipObservation) -> tuple[_FilterState, float, Outcome]:
         state = self._step(state, obs.t_acquired)
-        if obs.confidence < self.cfg.min_confidence:
+        if state.confirmed and obs.t_acquired - state.last_accept > self.cfg.lost_after_silence:
+            state = replace(state, confirmed=False, streak=0, candidate=None)
+        if not (obs.confidence >= self.cfg.min_confidence and np.isfinite(obs.confidence)
+                and np.isfinite(obs.tip).all()):
             state = replace(state, misses=state.misses + 1)
             return self._widen_if_lost(state, obs.t_acquired), float("nan"), Outcome.MISS
         pose = self.imaging.probe_pose(*(self.encoders.at(a, obs.t_acquired)[0]
@@ -240,6 +304,14 @@ class TipEstimator:
         u, v = obs.tip
         z_world = self.imaging.pixel_to_world(u, v, pose)
         g = self.imaging.geometry
+        depth = self.encoders.at("needle", obs.t_acquired)[0]
+        lag = self.lag_at(obs.t_acquired)
+        half_slice = self.imaging.slice_thickness / 2.0
+        noise = 3.0 * self.cfg.pixel_sigma * max(g.spacing_x, g.spacing_z)
+        rejection = (self.region.check(z_world, half_slice, depth, lag, noise)
+                     or out_of_plane(float(state.x[1]), float(np.sqrt(max(state.P[1, 1], 0.0))), pose.y, half_slice))
+        if rejection is not None:
+            return self._reject(state, obs, rejection)
         scale = (self.cfg.pixel_sigma / max(obs.confidence, 1e-3)) ** 2
         probe_var = self.cfg.encoder_position_sigma ** 2
         R = np.diag([scale * g.spacing_x ** 2 + probe_var, self._var_slice + probe_var,
@@ -252,19 +324,96 @@ class TipEstimator:
         if not d2 <= self.gate:
             state = replace(state, rejections=state.rejections + 1)
             return self._widen_if_lost(state, obs.t_acquired), d2, Outcome.GATED
+        offset = self.region.along_path_offset(z_world, depth, lag)
+        sighting = (depth, lag, z_world)
+        if not state.confirmed:
+            behind = self._behind_reference(state, offset, depth, slack=self.pcfg.consistency_tolerance)
+            if behind > self.blind_advance:
+                return self._reject(state, obs, self._no_progress(behind))
+            consistent = state.candidate is not None and self._consistent(state.candidate, sighting, obs.confidence)
+            streak = state.streak + 1 if consistent else 1
+            mean = offset if offset is None or streak == 1 or state.candidate_offset is None else \
+                state.candidate_offset + (offset - state.candidate_offset) / streak
+            if streak < self.pcfg.confirm_observations:
+                return replace(state, streak=streak, candidate=sighting, candidate_offset=mean, rejections=0,
+                               misses=0), d2, Outcome.CANDIDATE
+            smoothed = mean       # confirmed: the smoothed offset starts from the streak's mean
+        else:
+            smoothed = offset if offset is None or state.offset is None else \
+                state.offset + OFFSET_SMOOTHING * (offset - state.offset)
+        behind = self._behind_reference(state, smoothed, depth)
+        if behind > self.blind_advance:
+            return self._reject(state, obs, self._no_progress(behind))
+        reference = self._follow_reference(state, smoothed, depth)
         x, P = kf_update(state.x, state.P, z_world, R, self._H_img)
         # Successive "inside the slice" pseudo-measurements are not independent (the tip sits at one
         # elevation inside the slice for many frames), so averaging them must not shrink the
         # elevation variance below that of one uniform slice.
         self._widen_axis(P, 1, self._var_slice)
-        return (_FilterState(state.t, x, P, rejections=0, misses=0,
-                             last_accept=obs.t_acquired, lost_widened=False), d2, Outcome.ACCEPTED)
+        return (replace(state, x=x, P=P, rejections=0, misses=0, last_accept=obs.t_acquired, lost_widened=False,
+                        confirmed=True, streak=0, candidate=sighting, candidate_offset=None, offset=smoothed,
+                        offset_ref=reference,
+                        ref_depth=depth, confirmed_depth=depth - max(0.0, behind)), d2, Outcome.ACCEPTED)
+
+    def _reject(self, state: _FilterState, obs: TipObservation, rejection: Rejection):
+        self._rejections[id(obs)] = rejection
+        state = replace(state, rejections=state.rejections + 1, streak=0, candidate=None)
+        return self._widen_if_lost(state, obs.t_acquired), float("nan"), Outcome.IMPLAUSIBLE
+
+    def _no_progress(self, behind: float) -> Rejection:
+        return Rejection("NO_PROGRESS", f"does not move with the needle: {behind * 1e3:.2f} mm behind where the "
+                         f"confirmed track and the encoder put the tip (blind-advance budget "
+                         f"{self.blind_advance * 1e3:.2f} mm)", behind - self.blind_advance)
+
+    def _behind_reference(self, state: _FilterState, offset: Optional[float], depth: float,
+                          slack: float = 0.0) -> float:
+        """How far (m) the along-path offset has fallen behind the confirmed track's reference (which
+        may itself fall by progress_drift per metre of travel); 0 where the image cannot see
+        along-path motion or there is no track yet."""
+        if offset is None or state.offset_ref is None:
+            return 0.0
+        reference = state.offset_ref - self.pcfg.progress_drift * abs(depth - state.ref_depth)
+        return max(0.0, reference - offset - slack)
+
+    def _follow_reference(self, state: _FilterState, offset: Optional[float], depth: float) -> Optional[float]:
+        """The track's reference offset follows the smoothed one over REFERENCE_TRAVEL of needle travel
+        (not in time: a held needle keeps it), falling by at most progress_drift per metre: a
+        detection stuck on a fixed point then falls behind it by nearly all of the travel."""
+        if offset is None:
+            return state.offset_ref
+        if state.offset_ref is None:
+            return offset
+        travel = abs(depth - state.ref_depth)
+        step = (offset - state.offset_ref) * min(1.0, travel / REFERENCE_TRAVEL)
+        return state.offset_ref + max(step, -self.pcfg.progress_drift * travel)
+
+    def _consistent(self, previous: tuple, current: tuple, confidence: float) -> bool:
+        """Two sightings agree with each other and with the needle's motion between them (within twice
+        the difference's tracker noise)."""
+        (s0, lag0, p0), (s1, lag1, p1) = previous, current
+        travel = (s1 - lag1) - (s0 - lag0)
+        cfg = self.pcfg
+        residual = (p1 - p0) - self.needle.direction * travel
+        band = self.region.band(max(s0, s1), 0.0)
+        g = self.imaging.geometry
+        noise = self.cfg.pixel_sigma * max(g.spacing_x, g.spacing_z) / max(confidence, self.cfg.min_confidence)
+        tolerance = (cfg.consistency_tolerance + 2.0 * np.sqrt(2.0) * noise
+                     + (cfg.axial_shortfall + cfg.max_curvature * band.longest) * abs(travel)
+                     + min(cfg.slip_allowance, abs(travel)))
+        in_image = float(np.hypot(residual[0], residual[2]))
+        elevation = abs(float(residual[1]))
+        return in_image <= tolerance and elevation <= self.imaging.slice_thickness + tolerance
 
     def _widen_if_lost(self, state: _FilterState, t: float) -> _FilterState:
+        if self._lost_counts(state, t):
+            state = replace(state, confirmed=False)
+        return self._widen(state, t)
+
+    def _widen(self, state: _FilterState, t: float) -> _FilterState:
         """On losing the tip, stop pretending to know the offset: the elevation widens to the slice
         thickness (misses: the tip left the slice) and, after repeated gating, x/z widen to the prior
         too (we may be locked on a wrong offset), so the tracker can be re-acquired."""
-        if state.lost_widened or self._status(state, t) is not TrackingStatus.LOST:
+        if state.lost_widened or not self._lost_counts(state, t):
             return state
         P = state.P.copy()
         widen = np.zeros(3)
@@ -287,10 +436,13 @@ class TipEstimator:
                 for j in (k, k + 6):
                     P[i, j] += extra
 
-    def _status(self, state: _FilterState, t: float) -> TrackingStatus:
+    def _lost_counts(self, state: _FilterState, t: float) -> bool:
         cfg = self.cfg
-        if (state.rejections >= cfg.lost_after_rejections or state.misses >= cfg.lost_after_misses
-                or t - state.last_accept > cfg.lost_after_silence):
+        return (state.rejections >= cfg.lost_after_rejections or state.misses >= cfg.lost_after_misses
+                or t - state.last_accept > cfg.lost_after_silence)
+
+    def _status(self, state: _FilterState, t: float) -> TrackingStatus:
+        if not state.confirmed or self._lost_counts(state, t):
             return TrackingStatus.LOST
         return TrackingStatus.TRACKING
 

@@ -80,6 +80,27 @@ class ImagingModel:
         return 0.0 <= u < self.geometry.width_px and 0.0 <= v < self.geometry.height_px
 
 
+@dataclass
+class AxialLag:
+    """The compression lag L = s - (the tip's cut length) of a first-order axial lag of time
+    constant tau: L' = s_dot - L / tau, integrated exactly with the needle velocity held over each
+    step. tau = 0: no lag (L stays 0)."""
+
+    tau: float
+    value: float = 0.0
+    t: float | None = None
+
+    def update(self, t: float, velocity: float) -> float:
+        if self.tau <= 0 or self.t is None:
+            self.t = t
+            return self.value
+        dt = max(0.0, t - self.t)
+        decay = float(np.exp(-dt / self.tau))
+        self.value = self.value * decay + self.tau * velocity * (1.0 - decay)
+        self.t = t
+        return self.value
+
+
 def brake(position: float, velocity: float, max_acceleration: float, dt: float) -> tuple[float, float, float]:
     """One step of braking at full deceleration to rest: (position, velocity, acceleration) after dt.
     Exact for constant deceleration (trapezoidal position update), stopping exactly at rest."""

@@ -6,7 +6,9 @@ It knows the limits and the mode, not the controller. A command is approved only
   limit), within the velocity and acceleration limits, consistent with the previous approved state
   (no jumps in position or velocity), and leaves room to brake inside the position limits;
 - moves an axis only in a mode that allows it (APPROACH, INSERT, RETRACT; SEARCH for the probe), and
-  advances the needle only while the tip estimate is tight and tracking not lost for long.
+  advances the needle only while the tip estimate is tight, tracking not lost for long, and the
+  needle not further than the blind-advance budget (plus one plan step at the top insertion speed)
+  past the depth the last confirmed tip observation accounts for.
 Where motion is not allowed, an axis must be braking: its speed must stay inside a braking envelope
 that starts when the stop was required (the speed then plus what a jerk-limited ramp-down of the
 acceleration adds, for a grace period of one MPC step plus that ramp, then falling at least at half
@@ -76,6 +78,10 @@ class SafetyMonitor:
         # the braking envelope allows one supervisor period plus the jerk ramp before deceleration
         self._grace = {a: config.mpc.dt + self.limits.axis(a).max_acceleration / self.limits.axis(a).max_jerk
                        for a in AXES}
+        # the supervisor stops the needle before the budget; this independent check allows one plan
+        # step at the top insertion speed on top
+        sup = config.supervisor
+        self._blind_allowance = sup.blind_advance + sup.insertion_speed_range[1] * config.mpc.dt
 
     # -------------------------------------------------------------- set-up
     def reset(self, t: float, positions: Mapping[str, float], velocities: Mapping[str, float] | None = None) -> None:
@@ -155,7 +161,8 @@ class SafetyMonitor:
     # ------------------------------------------------------------ internals
     def _check(self, t, mode, previous, commands, estimate, dt, stage, remember) -> Verdict:
         faults: list[Fault] = []
-        needle_blocked, reason = self._needle_blocked(t, mode, estimate)
+        needle = commands.get("needle")
+        needle_blocked, reason = self._needle_blocked(t, mode, estimate, None if needle is None else needle.position)
         if not self.tripped:
             for axis in AXES:
                 command = commands.get(axis)
@@ -239,8 +246,10 @@ class SafetyMonitor:
                                           f"(envelope {envelope * 1e3:.3f} mm/s; {why})")
         return None
 
-    def _needle_blocked(self, t: float, mode: Mode, estimate: Optional[StateEstimate]) -> tuple[bool, str]:
-        """The needle may advance in INSERT only with a tight estimate and tracking not lost for long."""
+    def _needle_blocked(self, t: float, mode: Mode, estimate: Optional[StateEstimate],
+                        depth: Optional[float] = None) -> tuple[bool, str]:
+        """The needle may advance in INSERT only with a tight estimate, tracking not lost for long and
+        within the blind-advance budget of the last confirmed tip."""
         if mode is not Mode.INSERT:
             self._lost_since = None
             return False, ""
@@ -256,6 +265,11 @@ class SafetyMonitor:
         sigma = tip_sigma_max(estimate)
         if sigma > sup.max_tip_sigma:
             return True, f"tip uncertainty {sigma * 1e3:.2f} mm > {sup.max_tip_sigma * 1e3:.2f} mm"
+        if estimate.confirmed_depth is None:
+            return True, "no confirmed tip"
+        if depth is not None and depth > estimate.confirmed_depth + self._blind_allowance:
+            return True, (f"{(depth - estimate.confirmed_depth) * 1e3:.2f} mm past the last confirmed tip "
+                          f"(budget {sup.blind_advance * 1e3:.2f} mm)")
         return False, ""
 
     def _brake(self, t: float, prev: StageCommand, dt: float) -> StageCommand:

@@ -6,9 +6,13 @@ INSERT -> TRACKING_LOST (needle brakes) -> SEARCH (probe sweeps around the predi
        -> reacquired -> INSERT
 any active mode -> FAULT -> QUICK_STOP -> (operator reset) -> IDLE
 
-The needle never advances while the tip estimate's largest 1-sigma exceeds `max_tip_sigma` or
-while tracking has been lost longer than `lost_timeout`; the probe may keep moving to search.
-Every mode change is an Event.
+The needle never advances while the tip estimate's largest 1-sigma exceeds `max_tip_sigma`, while
+tracking has been lost longer than `lost_timeout`, or further than `blind_advance` past the depth the
+last confirmed tip observation accounts for (the blind-advance budget); the probe may keep moving to
+search. Insertion resumes only on a confirmed tip with budget left. Named stops (Faults, then quick
+stop): TIP_UNCONFIRMED (the search, or the budget, ran out for `search_timeout`), TIP_UNREACHABLE (the
+probe cannot follow the predicted tip: a probe axis at its limit), TARGET_UNREACHABLE (the needle is
+at its depth limit short of the target). Every mode change is an Event.
 """
 from __future__ import annotations
 
@@ -19,9 +23,11 @@ from typing import Callable, Iterable, Optional
 import numpy as np
 
 from needle.events import Event, Fault, Severity
+from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
-from needle.control.model import NeedleModel
+from needle.control.model import AxialLag, NeedleModel, braking_distance
+from needle.control.reachability import Workspace
 from needle.control.types import StateEstimate, TrackingStatus
 
 SOURCE = "control.supervisor"
@@ -121,7 +127,8 @@ def tip_sigma_max(estimate: StateEstimate) -> float:
 
 
 class Supervisor:
-    def __init__(self, config: ControlConfig, on_event: Optional[Callable[[Event], None]] = None):
+    def __init__(self, config: ControlConfig, on_event: Optional[Callable[[Event], None]] = None,
+                 geometry: ImageGeometry | None = None):
         self.config = config
         self.cfg = config.supervisor
         self.needle = NeedleModel.from_config(config.needle)
@@ -133,8 +140,10 @@ class Supervisor:
         self._lost_since: Optional[float] = None
         self._pending: list[Trigger] = []
         self._faults: list[Fault] = []
-        self.lag = 0.0                        # axial compression still to be recovered, m
-        self._lag_t: Optional[float] = None
+        self._lag = AxialLag(config.needle.axial_lag_time)   # axial compression still to be recovered
+        self.workspace = Workspace(config, geometry)
+        self._blind_since: Optional[float] = None   # since when the blind-advance budget is spent
+        self._blind_logged = False
 
     # ------------------------------------------------------------- commands
     def request(self, trigger: Trigger) -> None:
@@ -190,12 +199,16 @@ class Supervisor:
                 continue  # reset only once everything stands still
             fired.append(trigger)
         mode, s = self.mode, stages.position["needle"]
+        if estimate is not None:
+            self._watch_budget(t, stages, estimate)
         if mode is Mode.HOMING and stages.homed:
             fired.append(Trigger.HOMED)
         elif mode is Mode.APPROACH and self._approach_done(stages, estimate):
             fired.append(Trigger.APPROACH_DONE)
         elif mode is Mode.INSERT and estimate is not None:
-            if self._needle_must_stop(t, estimate):
+            if self._unreachable(t, stages, estimate):
+                pass          # a named stop: its fault fires at the next step, the needle holds meanwhile
+            elif self._needle_must_stop(t, estimate, stages):
                 fired.append(Trigger.TRACKING_LOST)
             elif (self.remaining(estimate) <= cfg.target_tolerance
                   and abs(stages.velocity["needle"]) <= cfg.settle_speed):
@@ -204,9 +217,11 @@ class Supervisor:
             fired.append(Trigger.NEEDLE_STOPPED)
         elif mode is Mode.SEARCH:
             if (estimate is not None and estimate.status is TrackingStatus.TRACKING
-                    and tip_sigma_max(estimate) <= cfg.max_tip_sigma):
+                    and tip_sigma_max(estimate) <= cfg.max_tip_sigma and self.blind_travel(stages, estimate) <= cfg.blind_advance):
                 fired.append(Trigger.REACQUIRED)
             elif t - self._entered > cfg.search_timeout:
+                self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip after searching {cfg.search_timeout:.1f} s; "
+                                 "the needle does not advance again")
                 fired.append(Trigger.SEARCH_TIMEOUT)
         elif (mode is Mode.TARGET_REACHED and cfg.hold_time is not None
               and t - self._entered >= cfg.hold_time):
@@ -222,17 +237,13 @@ class Supervisor:
         with a first-order axial lag the tip still has the lag built up so far to catch up."""
         return self.needle.along_path_distance(estimate.tip_position, self.target) - self.lag
 
+    @property
+    def lag(self) -> float:
+        """Axial compression still to be recovered, m."""
+        return self._lag.value
+
     def _track_lag(self, t: float, stages: StageState) -> None:
-        """The compression lag L = s - (tip's cut length) obeys L' = s_dot - L / tau: integrate it
-        exactly from the needle encoder's velocity (held over the step)."""
-        tau = self.config.needle.axial_lag_time
-        if tau <= 0 or self._lag_t is None:
-            self._lag_t = t
-            return
-        dt = max(0.0, t - self._lag_t)
-        decay = np.exp(-dt / tau)
-        self.lag = self.lag * decay + tau * stages.velocity["needle"] * (1.0 - decay)
-        self._lag_t = t
+        self._lag.update(t, stages.velocity["needle"])
 
     def approach_pose(self, depth: float = 0.0) -> dict:
         """Probe position (encoder coordinates) over the kinematic tip at `depth`, face at the contact depth."""
@@ -256,13 +267,72 @@ class Supervisor:
         goal = {"probe_x": tip[0] - home[0], "probe_y": tip[1] - home[1], "probe_z": cfg.probe_contact_z - home[2]}
         return all(abs(stages.position[a] - goal[a]) <= cfg.approach_tolerance for a in goal)
 
-    def _needle_must_stop(self, t: float, estimate: StateEstimate) -> bool:
+    def _needle_must_stop(self, t: float, estimate: StateEstimate, stages: StageState) -> bool:
         if estimate.status is TrackingStatus.TRACKING:
             self._lost_since = None
         elif self._lost_since is None:
             self._lost_since = t
         lost_too_long = self._lost_since is not None and t - self._lost_since > self.cfg.lost_timeout
-        return lost_too_long or tip_sigma_max(estimate) > self.cfg.max_tip_sigma
+        return (lost_too_long or tip_sigma_max(estimate) > self.cfg.max_tip_sigma or bool(self._faults)
+                or self.blind_travel(stages, estimate) > self.cfg.blind_advance)
+
+    def blind_travel(self, stages: StageState, estimate: StateEstimate) -> float:
+        """How far past the depth the last confirmed tip observation accounts for the needle will be
+        once it has braked from where it is now (inf: no confirmed tip yet), m."""
+        if estimate.confirmed_depth is None:
+            return float("inf")
+        s, v = stages.position["needle"], stages.velocity["needle"]
+        braking = max(0.0, braking_distance(v, self.config.limits.needle.max_acceleration))
+        return s + max(v, 0.0) * self.config.mpc.dt + braking - estimate.confirmed_depth
+
+    def _watch_budget(self, t: float, stages: StageState, estimate: StateEstimate) -> None:
+        """The budget spent for search_timeout in all (however often the mode changes meanwhile) is a
+        named stop; it counts as restored once a confirmed tip accounts for half the budget again."""
+        cfg = self.cfg
+        if self.mode not in (Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH):
+            self._blind_since, self._blind_logged = None, False
+            return
+        travel = self.blind_travel(stages, estimate)
+        if travel > cfg.blind_advance:
+            if self._blind_since is None:
+                self._blind_since = t
+                depth = estimate.confirmed_depth
+                self._emit(Event(t, SOURCE, "BLIND_ADVANCE",
+                                 f"the needle would be {travel * 1e3:.2f} mm past the depth the last confirmed tip "
+                                 f"accounts for ({'none yet' if depth is None else f'{depth * 1e3:.2f} mm'}; budget "
+                                 f"{cfg.blind_advance * 1e3:.2f} mm): it stops and the probe searches",
+                                 Severity.WARNING, {"blind_travel_m": travel}))
+            elif t - self._blind_since > cfg.search_timeout and not self._blind_logged:
+                self._blind_logged = True
+                self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip accounts for the needle's depth for "
+                                 f"{cfg.search_timeout:.1f} s; the needle does not advance again")
+        elif travel <= cfg.blind_advance / 2.0:
+            self._blind_since, self._blind_logged = None, False
+
+    def _unreachable(self, t: float, stages: StageState, estimate: StateEstimate) -> bool:
+        """In INSERT: can the probe still follow the tip a little ahead (up to the budget, or the
+        target), and can the needle still reach the target? If not, a named stop."""
+        cfg = self.cfg
+        remaining = self.remaining(estimate)
+        ahead = float(np.clip(remaining, 0.0, cfg.blind_advance))
+        problem = self.workspace.follow_problem(estimate.tip_position + self.needle.direction * ahead)
+        if problem is not None:
+            self._named_stop(t, "TIP_UNREACHABLE", f"the probe can no longer follow the tip: {problem}")
+            return True
+        s, limit = stages.position["needle"], self.workspace.depth_limit()
+        if s + remaining > limit + cfg.target_tolerance and s >= limit - cfg.blind_advance:
+            self._named_stop(t, "TARGET_UNREACHABLE", f"the needle is at {s * 1e3:.1f} mm, its depth limit "
+                             f"{limit * 1e3:.1f} mm (limits.insertion_depth_limit), and the target is "
+                             f"{remaining * 1e3:.1f} mm further")
+            return True
+        return False
+
+    def _named_stop(self, t: float, code: str, message: str) -> None:
+        if any(f.code == code for f in self._faults):
+            return
+        fault = Fault(t, SOURCE, code, message, reaction="quick stop of every axis")
+        self._emit(fault)
+        self._faults.append(fault)
 
     # --------------------------------------------------------------- intent
     def intent(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> Intent:
@@ -274,7 +344,7 @@ class Supervisor:
         if mode is Mode.APPROACH and cfg.approach_depth is not None:
             target_depth, bounds = cfg.approach_depth, (-cfg.approach_speed, cfg.approach_speed)
         elif mode is Mode.INSERT and estimate is not None:
-            advance = not self._needle_must_stop(t, estimate)
+            advance = not self._needle_must_stop(t, estimate, stages)
             target_depth = s + self.remaining(estimate)
             bounds = (0.0, cfg.insertion_speed if advance else 0.0)
         elif mode is Mode.RETRACT:

@@ -29,6 +29,9 @@ class StateEstimate:
     status: TrackingStatus
     # true tip minus encoder-kinematic tip (bending, axial lag), m in W; None if not estimated
     kinematic_offset: Optional[np.ndarray] = None
+    # needle depth the last confirmed tip observation accounts for, m; None: no confirmed tip yet.
+    # The needle may advance at most supervisor.blind_advance beyond it.
+    confirmed_depth: Optional[float] = None
 
     @property
     def sigma(self) -> np.ndarray:

@@ -96,7 +96,7 @@ def test_outlier_is_gated_and_changes_nothing(plant_cls):
         *(est.encoders.at(a, t)[0] for a in ("probe_x", "probe_y", "probe_z"))))
     outlier = TipObservation(t, box_around(pose_px[0] + 40.0, pose_px[1] - 30.0, 24, 24), 0.95)
     result = est.add_observation(outlier, now=t)
-    assert result.outcome is Outcome.GATED
+    assert result.outcome in (Outcome.GATED, Outcome.IMPLAUSIBLE)   # rejected before any update
     assert result.mahalanobis2 > est.gate
     after = est.estimate(t)
     np.testing.assert_array_equal(after.tip_position, before.tip_position)

@@ -1,0 +1,132 @@
+"""Where the tip can be, from the needle's own kinematics, and whether an observation can be the tip.
+
+The encoder depth s, the calibrated insertion axis (entry point e, direction d) and the bending
+bound give a region: the tip has cut a length l of at most s (plus the registration error) and at
+least s minus the compression lag, the axial shortfall and the stick-slip deficit, and lies within
+curvature * l^2 / 2 (plus the registration error) of the axis point e + l d. A 2D image places an
+observation at (x, z) in W; its elevation is only known to lie inside the beam's slice around the
+imaging plane. The observation can be the tip only if that slice segment comes within the region's
+radius (plus the tracker's noise) of the axis between the two depths. Everything here comes from the
+controller's configuration and the encoders, never from the simulated world.
+
+The same geometry says what a rejected observation most likely is: a point of the shaft (the plane
+cuts the needle behind where the tip can be: out-of-plane imaging, or a tracker stuck on the shaft),
+or something off the needle's path altogether.
+
+The along-path offset `along_path_offset` is how far the observed tip is ahead (+) of where the lag
+model puts it on the axis, as the image sees it; a tip that moves with the needle keeps it nearly
+constant, a detection stuck on a fixed point loses one millimetre per millimetre of insertion.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from needle.control.config import ControlConfig
+from needle.control.model import NeedleModel
+
+# The image sees the along-path motion only where the axis has a component in the image plane's
+# x-z directions; below this squared fraction (a needle nearly perpendicular to the plane) it cannot.
+MIN_IN_IMAGE = 0.1
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why an observation is not the tip: `code` ON_SHAFT, OFF_PATH, OUT_OF_PLANE or NO_PROGRESS,
+    a one-line `reason`, and the distance (m) by which it misses what the check allows."""
+
+    code: str
+    reason: str
+    distance: float
+
+
+@dataclass(frozen=True)
+class TipBand:
+    """The tip's possible cut length [shortest, longest] along the axis and the region's radius, m."""
+
+    shortest: float
+    longest: float
+    radius: float
+
+
+class TipRegion:
+    def __init__(self, config: ControlConfig):
+        self.cfg = config.plausibility
+        self.needle = NeedleModel.from_config(config.needle)
+
+    def band(self, depth: float, lag: float) -> TipBand:
+        cfg = self.cfg
+        depth = max(0.0, depth)
+        longest = depth + cfg.calibration_tolerance
+        shortest = max(0.0, depth - max(lag, 0.0) - cfg.axial_shortfall * depth - cfg.slip_allowance
+                       - cfg.calibration_tolerance)
+        radius = 0.5 * cfg.max_curvature * longest ** 2 + cfg.calibration_tolerance
+        return TipBand(shortest, longest, radius)
+
+    def check(self, point: np.ndarray, half_slice: float, depth: float, lag: float,
+              noise: float) -> Optional[Rejection]:
+        """`point`: the observation in W (its y = the imaging plane's elevation); the tip may be
+        anywhere within +-half_slice of it in y. `noise`: the tracker's localisation allowance, m."""
+        band = self.band(depth, lag)
+        e, d = self.needle.entry_point, self.needle.direction
+        lo = point - np.array([0.0, half_slice, 0.0])
+        hi = point + np.array([0.0, half_slice, 0.0])
+        allowed = band.radius + noise
+        miss = segment_distance(lo, hi, e + band.shortest * d, e + band.longest * d)
+        if miss <= allowed:
+            return None
+        on_shaft = segment_distance(lo, hi, e, e + band.shortest * d)
+        if on_shaft <= allowed:
+            behind = band.shortest - float(d @ (point - e))
+            return Rejection("ON_SHAFT", f"on the needle's shaft about {max(behind, 0.0) * 1e3:.1f} mm behind the "
+                             f"shortest cut the tip can have ({band.shortest * 1e3:.1f} mm at encoder depth "
+                             f"{depth * 1e3:.1f} mm)", miss - allowed)
+        return Rejection("OFF_PATH", f"{miss * 1e3:.1f} mm from the insertion axis between cut lengths "
+                         f"{band.shortest * 1e3:.1f} and {band.longest * 1e3:.1f} mm (allowed "
+                         f"{allowed * 1e3:.1f} mm: bending, registration, tracker noise)", miss - allowed)
+
+    def along_path_offset(self, point: np.ndarray, depth: float, lag: float) -> Optional[float]:
+        """How far along the axis the observed tip is ahead of the lag model's tip (m), from the
+        image's x and z only; None where the image does not see along-path motion."""
+        d = self.needle.direction
+        d_image = d[[0, 2]]
+        weight = float(d_image @ d_image)
+        if weight < MIN_IN_IMAGE:
+            return None
+        residual = (point - self.needle.kinematic_tip(depth - lag))[[0, 2]]
+        return float(residual @ d_image) / weight
+
+
+def out_of_plane(tip_elevation: float, elevation_sigma: float, plane: float, half_slice: float) -> Optional[Rejection]:
+    """The predicted tip lies outside the beam's slice (by more than twice its elevation sigma): an echo
+    in this plane is the shaft crossing it, not the tip."""
+    offset = abs(tip_elevation - plane) - 2.0 * elevation_sigma - half_slice
+    if offset <= 0.0:
+        return None
+    return Rejection("OUT_OF_PLANE", f"the tip is predicted {abs(tip_elevation - plane) * 1e3:.1f} mm from the "
+                     f"imaging plane (slice half-width {half_slice * 1e3:.1f} mm, elevation sigma "
+                     f"{elevation_sigma * 1e3:.1f} mm): an echo in the plane is where the shaft crosses it", offset)
+
+
+def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
+    """Shortest distance between the segments p0-p1 and q0-q1 (either may be a point)."""
+    u, v, w = p1 - p0, q1 - q0, p0 - q0
+    a, b, c, d, e = float(u @ u), float(u @ v), float(v @ v), float(u @ w), float(v @ w)
+    eps = 1e-18
+    if a <= eps and c <= eps:
+        return float(np.linalg.norm(w))
+    if a <= eps:
+        s, t = 0.0, float(np.clip(e / c, 0.0, 1.0))
+    elif c <= eps:
+        s, t = float(np.clip(-d / a, 0.0, 1.0)), 0.0
+    else:
+        denom = a * c - b * b
+        s = float(np.clip((b * e - c * d) / denom, 0.0, 1.0)) if denom > eps else 0.0
+        t = (b * s + e) / c
+        if t < 0.0:
+            t, s = 0.0, float(np.clip(-d / a, 0.0, 1.0))
+        elif t > 1.0:
+            t, s = 1.0, float(np.clip((b - d) / a, 0.0, 1.0))
+    return float(np.linalg.norm(w + s * u - t * v))
