@@ -1,35 +1,59 @@
-"""needle track: run the streaming tip tracker on a GOT-10k sequence folder or a video file.
+"""needle track: run one tracker on one sequence folder or one video, for a person to look at.
 
     needle track --data data/quick/seq_0001 --out results/track_seq1
     needle track --data clip.mp4 --init-box 400,120,24,24 --out results/track_clip
+    needle track --data data/quick/seq_0001 --tracker ncc --out results/track_ncc
 
-Writes to --out: boxes.txt (one x,y,w,h line per frame, the first = the initialisation box, GOT-10k
-style), confidence.txt (one value per frame; 1 for the initialisation frame) and summary.json
-(frames, frames/s, mean tracker latency, checkpoint, model preset).
+Writes to --out: track.csv (one row per frame: frame, box x,y,w,h, confidence, raw_confidence, status, and
+the error against the ground truth when the sequence has one), boxes.txt (one x,y,w,h line per frame, the
+first = the initialisation box, GOT-10k style), confidence.txt (one value per frame; 1 for the
+initialisation frame), overlay.mp4 (every frame with the ground-truth box, the tracker's box coloured by
+status, its confidence and status) and summary.json (frames, frames/s, settings, errors).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
-from needle.commands.common import add_checkpoint, add_data, add_json, add_out, emit_json, prepare_out
+import numpy as np
+
+from needle.commands.common import add_checkpoint, add_json, add_out, emit_json, prepare_out
 from needle.errors import DataError, UserError
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv"}
+TRACKERS = ("mambaxctrack", "ncc")
+CONFIDENCE_HELP = (
+    "The confidence column: for a MambaXCTrack checkpoint with a calibration, the estimated probability "
+    "that the tip is within the calibration's radius (1 mm) of the box centre; for a checkpoint without one "
+    "(the summary says which) the raw score-map peak, which ranks frames but is not a probability; for ncc "
+    "the peak normalised cross-correlation. raw_confidence is the model's score before calibration (empty "
+    "for ncc). status: tracking (confidence at or above the tracker's threshold), low (below it), coasting "
+    "(below it, --coast: the box is the last trusted one moved by the recent motion), lost (low for too "
+    "long), redetected (the box comes from a wider search); ncc always reports tracking.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_data(parser, required=True)
+    parser.description = (parser.description or "") + ". " + CONFIDENCE_HELP
+    parser.add_argument("--data", type=Path, required=True, metavar="PATH",
+                        help="one sequence folder, or a video (a sequence's groundtruth.txt gives the initial box "
+                             "and the error printed at the end)")
     add_out(parser, required=True)
+    parser.add_argument("--tracker", choices=TRACKERS, default="mambaxctrack",
+                        help="mambaxctrack (the --checkpoint model, default) or ncc (template matching)")
     add_checkpoint(parser)
     add_json(parser)
     parser.add_argument("--init-box", metavar="X,Y,W,H", default=None,
                         help="initial tip box in px (required for a video; default for a sequence: its first "
                              "groundtruth.txt line)")
     parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
+    parser.add_argument("--coast", action="store_true",
+                        help="let the learned tracker coast on its recent motion while confidence is low "
+                             "(bounded, then 'lost'); off by default")
+    parser.add_argument("--no-video", action="store_true", help="do not write overlay.mp4")
     parser.add_argument("--random-weights", choices=("lite", "paper"), default=None,
                         help="smoke test only: an untrained model of this preset instead of a checkpoint "
                              "(boxes are meaningless)")
@@ -46,17 +70,7 @@ def _parse_box(text: str) -> tuple[float, float, float, float]:
     return values
 
 
-def _frames_from_sequence(path: Path):
-    from needle.perception.datasets.got10k import load_sequence
-    sequence = load_sequence(path)
-    if len(sequence) == 0:
-        raise DataError(f"--data {path}: sequence has no frames")
-    fps = sequence.fps or 30.0
-    frames = (SimpleNamespace(image=sequence.load_image(i), t_acquired=i / fps, index=i) for i in range(len(sequence)))
-    return frames, tuple(float(v) for v in sequence.boxes[0])
-
-
-def _frames_from_video(path: Path):
+def _open_video(path: Path):
     import cv2
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
@@ -72,67 +86,208 @@ def _frames_from_video(path: Path):
             yield SimpleNamespace(image=cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), t_acquired=index / fps, index=index)
             index += 1
         capture.release()
-    return frames(), None
+    return frames(), fps
 
 
-def build_tracker(checkpoint: Path | None, random_weights: str | None, device: str):
-    from needle.perception.tracker import Tracker, TrackerConfig
-    config = TrackerConfig(device=device)
-    if random_weights:
-        from needle.perception.model import build_model, preset
-        return Tracker(build_model(preset(random_weights)), config), f"random:{random_weights}"
-    from needle.perception.shipped import default_checkpoint
-    path = checkpoint if checkpoint is not None else default_checkpoint()
-    if not path.is_file():
-        hint = ("the shipped model is produced by `needle train` (not trained in this build yet); "
-                "pass --checkpoint FILE") if checkpoint is None else "check the path"
-        raise DataError(f"checkpoint {path}: file not found ({hint})")
-    return Tracker.from_checkpoint(path, config), str(path)
+def _choice(args):
+    from needle.perception.evaluation.trackers import model_choice, ncc_choice, random_model_choice
+    from needle.perception.tracker import TrackerConfig
+
+    if args.tracker == "ncc":
+        if args.checkpoint or args.random_weights:
+            raise UserError("--tracker ncc takes no --checkpoint or --random-weights")
+        return ncc_choice()
+    config = TrackerConfig(device=args.device, coast=args.coast)
+    if args.random_weights:
+        return random_model_choice(args.random_weights, config)
+    return model_choice("mambaxctrack", args.checkpoint, config)
 
 
 def main(args: argparse.Namespace) -> int:
+    from needle.perception.evaluation.trackers import check_frames
+
     data: Path = args.data
     if not data.exists():
         raise UserError(f"--data {data}: not found")
+    sequence = None
     if data.is_dir():
-        frames, first_box = _frames_from_sequence(data)
+        from needle.perception.datasets.got10k import load_sequence
+        from needle.perception.evaluation.runner import frames_of
+        sequence = load_sequence(data)
+        frames, fps = frames_of(sequence), sequence.fps or 30.0
     elif data.suffix.lower() in VIDEO_SUFFIXES:
-        frames, first_box = _frames_from_video(data)
+        frames, fps = _open_video(data)
     else:
-        raise UserError(f"--data {data}: expected a GOT-10k sequence folder or a video file "
+        raise UserError(f"--data {data}: expected one sequence folder (with groundtruth.txt) or a video file "
                         f"({', '.join(sorted(VIDEO_SUFFIXES))})")
-    init_box = _parse_box(args.init_box) if args.init_box else first_box
+    init_box = _parse_box(args.init_box) if args.init_box else (
+        tuple(float(v) for v in sequence.boxes[0]) if sequence is not None else None)
     if init_box is None:
         raise UserError(f"--data {data}: a video has no ground truth; pass --init-box X,Y,W,H")
-    tracker, source = build_tracker(args.checkpoint, args.random_weights, args.device)
+    choice = _choice(args)
+    if sequence is not None:
+        check_frames(choice, [sequence])
+    tracker = choice.factory()
     out = prepare_out(args.out)
-    boxes, confidences, latencies = [], [], []
-    start = time.perf_counter()
-    for count, frame in enumerate(frames):
-        if args.max_frames is not None and count >= args.max_frames:
-            break
-        if count == 0:
-            tracker.init(frame, init_box)
-            boxes.append(init_box)
-            confidences.append(1.0)
-            continue
-        observation = tracker.track(frame)
-        boxes.append(observation.box)
-        confidences.append(observation.confidence)
-        latencies.append(observation.latency)
-    elapsed = time.perf_counter() - start
-    (out / "boxes.txt").write_text("".join(",".join(f"{v:.3f}" for v in box) + "\n" for box in boxes))
-    (out / "confidence.txt").write_text("".join(f"{c:.4f}\n" for c in confidences))
-    summary = {"data": str(data), "frames": len(boxes), "checkpoint": source,
-               "model": tracker.model_config.name,
-               "frames_per_s": (len(latencies) / sum(latencies)) if latencies else None,
-               "mean_latency_s": (sum(latencies) / len(latencies)) if latencies else None,
-               "wall_s": elapsed, "out": str(out)}
+    rows = _track(tracker, frames, init_box, args.max_frames, fps, None if args.no_video else out / "overlay.mp4",
+                  sequence)
+    errors = _errors(rows, sequence)
+    _write(out, rows, errors, sequence)
+    summary = _summary(args, choice, rows, errors, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
         emit_json(summary)
     else:
-        fps = summary["frames_per_s"]
-        print(f"tracked {len(boxes)} frames of {data} with {source}"
-              + (f" at {fps:.1f} frames/s" if fps else "") + f"; results in {out}")
+        print(_report(summary, errors))
     return 0
+
+
+def _track(tracker, frames, init_box, max_frames, fps, video_path, sequence) -> list[dict]:
+    overlay = None
+    rows = []
+    truth = sequence.boxes if sequence is not None else None
+    try:
+        for count, frame in enumerate(frames):
+            if max_frames is not None and count >= max_frames:
+                break
+            start = time.perf_counter()
+            if count == 0:
+                tracker.init(frame, init_box)
+                row = {"box": tuple(init_box), "confidence": 1.0, "raw_confidence": math.nan, "status": "init"}
+            else:
+                observation = tracker.track(frame)
+                row = {"box": tuple(observation.box), "confidence": float(observation.confidence),
+                       "raw_confidence": float(observation.raw_confidence), "status": observation.status}
+            row["seconds"] = time.perf_counter() - start
+            rows.append(row)
+            if video_path is not None:
+                if overlay is None:
+                    try:
+                        overlay = TrackOverlay(video_path, frame.image.shape[:2], fps)
+                    except OSError as exc:
+                        raise UserError(f"{exc} (OpenCV has no mp4v encoder here); pass --no-video") from None
+                overlay.add_track(frame.image, count, truth[count] if truth is not None else None, row)
+    finally:
+        if overlay is not None:
+            overlay.close()
+    return rows
+
+
+def _errors(rows: list[dict], sequence) -> dict | None:
+    """Error against the ground truth on the tracked frames after the first (not scored)."""
+    if sequence is None or len(rows) < 2:
+        return None
+    from needle.perception.evaluation.metrics import centre_error_px, score
+    boxes = np.array([r["box"] for r in rows], dtype=float)
+    truth = sequence.boxes[: len(rows)]
+    keep = np.arange(len(rows)) > 0
+    scores = score(boxes, truth, sequence.mm_per_px, mask=keep)
+    pixels = centre_error_px(boxes[keep], truth[keep])
+    visible = keep & ~sequence.absent[: len(rows)]
+    return {"frames": scores.frames, "auc": scores.auc, "precision": scores.precision,
+            "tip_error_px_mean": float(np.mean(pixels)), "tip_error_px_sd": float(np.std(pixels)),
+            "tip_error_mm_mean": scores.tip_error_mm_mean, "tip_error_mm_sd": scores.tip_error_mm_sd,
+            "visible_frames": int(visible.sum()),
+            "per_frame_px": [math.nan] + centre_error_px(boxes[1:], truth[1:]).tolist()}
+
+
+def _write(out: Path, rows: list[dict], errors: dict | None, sequence) -> None:
+    (out / "boxes.txt").write_text("".join(",".join(f"{v:.3f}" for v in r["box"]) + "\n" for r in rows))
+    (out / "confidence.txt").write_text("".join(f"{r['confidence']:.4f}\n" for r in rows))
+    spacing = sequence.mm_per_px if sequence is not None else None
+    header = ["frame", "x", "y", "w", "h", "confidence", "raw_confidence", "status"]
+    if errors is not None:
+        header += ["error_px"] + (["error_mm"] if spacing else [])
+    lines = [",".join(header)]
+    for index, r in enumerate(rows):
+        cells = [str(index + 1), *(f"{v:.3f}" for v in r["box"]), f"{r['confidence']:.4f}",
+                 "" if math.isnan(r["raw_confidence"]) else f"{r['raw_confidence']:.4f}", r["status"]]
+        if errors is not None:
+            px = errors["per_frame_px"][index]
+            cells.append("" if math.isnan(px) else f"{px:.2f}")
+            if spacing:
+                offset = _offset_mm(r["box"], sequence.boxes[index], spacing)
+                cells.append("" if index == 0 else f"{offset:.3f}")
+        lines.append(",".join(cells))
+    (out / "track.csv").write_text("\n".join(lines) + "\n")
+
+
+def _offset_mm(box, truth, spacing) -> float:
+    dx = (box[0] + box[2] / 2 - truth[0] - truth[2] / 2) * spacing[0]
+    dy = (box[1] + box[3] / 2 - truth[1] - truth[3] / 2) * spacing[1]
+    return math.hypot(dx, dy)
+
+
+def _summary(args, choice, rows, errors, out) -> dict:
+    tracked = [r["seconds"] for r in rows[1:]]
+    statuses = {}
+    for r in rows[1:]:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    return {"data": str(args.data), "frames": len(rows), "tracker": choice.name, "settings": choice.settings,
+            "checkpoint": choice.settings.get("checkpoint"), "model": choice.settings.get("model"),
+            "frames_per_s": (len(tracked) / sum(tracked)) if tracked and sum(tracked) > 0 else None,
+            "mean_latency_s": (sum(tracked) / len(tracked)) if tracked else None,
+            "statuses": statuses,
+            "error": None if errors is None else {k: v for k, v in errors.items() if k != "per_frame_px"},
+            "confidence": CONFIDENCE_HELP, "out": str(out)}
+
+
+def _report(summary: dict, errors: dict | None) -> str:
+    fps = summary["frames_per_s"]
+    lines = [f"tracked {summary['frames']} frames of {summary['data']} with {summary['tracker']}"
+             + (f" ({summary['checkpoint']})" if summary.get("checkpoint") else "")
+             + (f" at {fps:.1f} frames/s" if fps else "")]
+    if errors is not None:
+        mm = (f"{errors['tip_error_mm_mean']:.2f} ± {errors['tip_error_mm_sd']:.2f} mm, "
+              if errors["tip_error_mm_mean"] is not None else "")
+        lines.append(f"against the ground truth ({errors['frames']} frames, the initialisation frame not scored): "
+                     f"tip error {mm}{errors['tip_error_px_mean']:.1f} ± {errors['tip_error_px_sd']:.1f} px, "
+                     f"AUC {100 * errors['auc']:.1f} %, P {100 * errors['precision']:.1f} %")
+    if summary["statuses"]:
+        total = sum(summary["statuses"].values())
+        lines.append("status: " + ", ".join(f"{s} {100 * n / total:.1f} %" for s, n in sorted(summary["statuses"].items())))
+    lines.append(f"results in {summary['out']} (track.csv, boxes.txt, confidence.txt, summary.json"
+                 + (", overlay.mp4)" if (Path(summary["out"]) / "overlay.mp4").is_file() else ")"))
+    lines.append(CONFIDENCE_HELP)
+    return "\n".join(lines)
+
+
+def _overlay_base():
+    from needle.scenarios.overlay import OverlayVideo
+    return OverlayVideo
+
+
+class TrackOverlay(_overlay_base()):
+    """The closed-loop overlay's video writer, drawing what `needle track` saw: ground-truth box (green),
+    the tracker's box coloured by status, confidence and status in the top bar."""
+
+    def add_track(self, image, index: int, truth_box, row: dict) -> None:
+        import cv2
+        from needle.scenarios.overlay import GREEN, MAGENTA, RED, WHITE, YELLOW
+
+        colours = {"init": GREEN, "tracking": YELLOW, "redetected": (255, 255, 0), "low": (0, 140, 255),
+                   "coasting": MAGENTA, "lost": RED}
+        picture = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
+        if truth_box is not None:
+            _rectangle(picture, truth_box, GREEN)
+        status = row["status"]
+        if all(math.isfinite(v) for v in row["box"]):
+            _rectangle(picture, row["box"], colours.get(status, WHITE))
+            if status in ("coasting", "lost"):
+                x, y, w, h = row["box"]
+                mark = cv2.MARKER_TILTED_CROSS if status == "lost" else cv2.MARKER_DIAMOND
+                cv2.drawMarker(picture, (int(round(x + w / 2)), int(round(y + h / 2))), colours[status], mark, 10, 1)
+        cv2.rectangle(picture, (0, 0), (picture.shape[1], 18), (20, 20, 20), -1)
+        raw = row["raw_confidence"]
+        text = f"frame {index + 1}  conf {row['confidence']:.2f}" + ("" if math.isnan(raw) else f" (raw {raw:.2f})") \
+            + f"  {status}"
+        cv2.putText(picture, text, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colours.get(status, WHITE), 1, cv2.LINE_AA)
+        legend = "green: truth  yellow: tracking  orange: low  magenta: coasting  red: lost"
+        cv2.putText(picture, legend, (4, picture.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.33, WHITE, 1, cv2.LINE_AA)
+        self.writer.write(picture)
+
+
+def _rectangle(picture, box, colour) -> None:
+    import cv2
+    x, y, w, h = (float(v) for v in box)
+    cv2.rectangle(picture, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 1)
