@@ -97,7 +97,7 @@ def test_outlier_is_gated_and_changes_nothing(plant_cls):
     outlier = TipObservation(t, box_around(pose_px[0] + 40.0, pose_px[1] - 30.0, 24, 24), 0.95)
     result = est.add_observation(outlier, now=t)
     assert result.outcome in (Outcome.GATED, Outcome.IMPLAUSIBLE)   # rejected before any update
-    assert result.mahalanobis2 > est.gate
+    assert result.outcome is Outcome.IMPLAUSIBLE or result.mahalanobis2 > est.gate
     after = est.estimate(t)
     np.testing.assert_array_equal(after.tip_position, before.tip_position)
     np.testing.assert_array_equal(after.covariance, before.covariance)

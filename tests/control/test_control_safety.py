@@ -20,8 +20,8 @@ LIM = {a: CFG.limits.axis(a) for a in AXES}
 START = {"needle": 0.02, "probe_x": 0.0, "probe_y": 0.0, "probe_z": 0.0}
 
 
-def tight(t=0.0, status=TrackingStatus.TRACKING, sigma=2e-4):
-    return StateEstimate(t, np.zeros(3), np.zeros(3), np.eye(3) * sigma ** 2, status)
+def tight(t=0.0, status=TrackingStatus.TRACKING, sigma=2e-4, confirmed_depth=1.0):
+    return StateEstimate(t, np.zeros(3), np.zeros(3), np.eye(3) * sigma ** 2, status, confirmed_depth=confirmed_depth)
 
 
 def monitor(events=None):
@@ -116,7 +116,7 @@ def test_needle_may_not_advance_on_an_uncertain_estimate(estimate):
 
 def test_needle_may_not_advance_once_lost_too_long():
     m = monitor()
-    lost = StateEstimate(0, np.zeros(3), np.zeros(3), np.eye(3) * 1e-8, TrackingStatus.LOST)
+    lost = StateEstimate(0, np.zeros(3), np.zeros(3), np.eye(3) * 1e-8, TrackingStatus.LOST, confirmed_depth=1.0)
     v, p, t = 1e-4, 0.02, 0.0
     m.last["needle"] = StageCommand(0.0, "needle", p, v)
     codes = []

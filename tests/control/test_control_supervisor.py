@@ -23,8 +23,10 @@ def stages(needle=0.0, probe=None, velocity=None, homed=True):
     return StageState(position, vel, homed)
 
 
-def estimate(t, tip, sigma=2e-4, status=TrackingStatus.TRACKING):
-    return StateEstimate(t, np.asarray(tip, float), np.zeros(3), np.eye(3) * sigma ** 2, status)
+def estimate(t, tip, sigma=2e-4, status=TrackingStatus.TRACKING, confirmed_depth=1.0):
+    """`confirmed_depth`: the depth the last confirmed tip accounts for (default: far beyond any test depth)."""
+    return StateEstimate(t, np.asarray(tip, float), np.zeros(3), np.eye(3) * sigma ** 2, status,
+                         confirmed_depth=confirmed_depth)
 
 
 def kinematic_tip(s):
