@@ -21,6 +21,10 @@ class Frame:
     probe_pose: Optional[ProbePose] = None
     source_id: str = ""
     index: int = -1
+    # where a live source says the image and the probe are (4x4, metres, in its reference frame):
+    # pixel (column, row, 0, 1) -> reference, and the full probe pose (ProbePose keeps its translation)
+    image_to_reference: Optional[np.ndarray] = None
+    probe_to_reference: Optional[np.ndarray] = None
 
     @property
     def pixel_spacing(self) -> tuple[float, float]:
