@@ -5,23 +5,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from needle.cli import main
-from needle.perception.checkpoint import save_checkpoint
 from needle.perception.datasets.got10k import SequenceWriter
-from needle.perception.model import build_model, preset
-
-TINY = dict(search_size=64, template_size=32, dim=8, heads=1, state=4, motion_length=6, motion_token_stride=2,
-            head_channels=8, lite_widths=(4, 8, 8))
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    """An untrained tiny model: its confidence is low everywhere, so a coasting switch shows in its statuses."""
-    torch.manual_seed(0)
-    model = build_model(preset("lite", **TINY)).eval()
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model)
 
 
 def write_dataset(root, frames=12, frame_step=1):

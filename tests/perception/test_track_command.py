@@ -6,16 +6,9 @@ import math
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from needle.cli import build_parser, main
-from needle.perception.checkpoint import save_checkpoint
 from needle.perception.datasets.got10k import SequenceWriter
-from needle.perception.model import build_model, preset
-
-TINY = dict(search_size=64, template_size=32, dim=8, heads=1, state=4, motion_length=6, motion_token_stride=2,
-            head_channels=8, lite_widths=(4, 8, 8))
-
 
 def write_sequence(folder, frames=10, frame_step=1, drift_after=None):
     """A translating texture with its box; after `drift_after` frames the box keeps moving but the image
@@ -66,9 +59,8 @@ def test_track_with_ncc_prints_the_error_and_writes_the_video(tmp_path, capsys):
 
 
 @pytest.mark.filterwarnings("ignore:.*no confidence calibration")
-def test_track_with_a_model_reports_status_and_coasting(tmp_path, capsys):
-    torch.manual_seed(0)
-    checkpoint = save_checkpoint(tmp_path / "tiny.pt", build_model(preset("lite", **TINY)).eval())
+def test_track_with_a_model_reports_status_and_coasting(tmp_path, capsys, tiny_checkpoint):
+    checkpoint = tiny_checkpoint
     write_sequence(tmp_path / "seq", frames=8)
     for flag, name in (([], "off"), (["--coast"], "on")):
         out = tmp_path / name
@@ -99,9 +91,8 @@ def test_track_on_a_video_has_no_error_line(tmp_path, capsys):
 
 
 @pytest.mark.filterwarnings("ignore:.*no confidence calibration")
-def test_track_refuses_a_sparse_export_for_a_motion_model(tmp_path, capsys):
-    torch.manual_seed(0)
-    checkpoint = save_checkpoint(tmp_path / "tiny.pt", build_model(preset("lite", **TINY)).eval())
+def test_track_refuses_a_sparse_export_for_a_motion_model(tmp_path, capsys, tiny_checkpoint):
+    checkpoint = tiny_checkpoint
     write_sequence(tmp_path / "seq", frames=9, frame_step=3)
     code = main(["track", "--data", str(tmp_path / "seq"), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o")])
     assert code != 0 and "motion prompt needs every frame" in capsys.readouterr().err
