@@ -11,6 +11,7 @@ from needle.errors import UserError
 SUBCOMMANDS = {
     "synth": ("synth", "export simulated ultrasound needle-insertion datasets (GOT-10k layout)"),
     "train": ("train", "train the MambaXCTrack tip tracker"),
+    "calibrate": ("calibrate", "fit or measure a tracker checkpoint's confidence calibration (ECE, reliability)"),
     "eval": ("evaluate", "evaluate trackers on a dataset (AUC, P, P_norm, tip error in mm)"),
     "track": ("track", "run the tracker on a sequence folder or a video"),
     "run": ("run", "run a closed-loop scenario (default: the embedded default scenario)"),

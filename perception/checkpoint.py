@@ -3,7 +3,8 @@ pickled code (DESIGN.md §5).
 
 File = `torch.save` of a plain dict {"format", "version", "config" (JSON text), "meta" (JSON text),
 "state_dict" (name -> tensor)}, read back with `torch.load(..., weights_only=True)`, which only
-rebuilds tensors and plain containers. A file that is not such a dict, is truncated, or whose weights
+rebuilds tensors and plain containers. The confidence calibration (perception/calibration.py) is
+plain JSON under meta["calibration"]; a checkpoint without one loads with identity calibration. A file that is not such a dict, is truncated, or whose weights
 do not fit the architecture its config describes raises DataError naming the file.
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 import torch
 
 from needle.config import validate
-from needle.errors import ConfigError, DataError
+from needle.errors import ConfigError, DataError, UserError
 from needle.perception.model import MambaXCTrack, ModelConfig, build_model
 
 FORMAT = "needle-mambaxctrack"
@@ -82,3 +83,43 @@ def load_model(path: str | Path, config_override: dict[str, Any] | None = None) 
         raise DataError(f"checkpoint {path}: weights do not fit the '{config.name}' architecture: {detail}")
     model.load_state_dict(state, strict=True)
     return model.eval(), meta
+
+
+CALIBRATION_KEY = "calibration"
+
+
+def stored_calibration(meta: dict[str, Any], path: str | Path, warn: bool = False):
+    """The calibration a checkpoint's meta holds; identity (raw confidence) for one without, with a
+    warning when `warn` so that nobody reads raw scores as probabilities unknowingly."""
+    from needle.perception.calibration import IDENTITY, Calibration
+
+    data = meta.get(CALIBRATION_KEY)
+    if data is None:
+        if warn:
+            import warnings
+            warnings.warn(f"checkpoint {path} has no confidence calibration: confidence is the raw score-map "
+                          "peak and the tracker's thresholds apply to it; run `needle calibrate`", UserWarning,
+                          stacklevel=3)
+        return IDENTITY
+    try:
+        return Calibration.from_json(data, source=f"checkpoint {path} calibration")
+    except ConfigError as exc:
+        raise DataError(f"checkpoint {path}: bad calibration ({exc})") from None
+
+
+def write_calibration(source: str | Path, out: str | Path, calibration) -> Path:
+    """Copy checkpoint `source` to `out` with `calibration` in its meta; weights, config and every other
+    field are copied unchanged. `out` may be `source` (the file is replaced atomically)."""
+    read_checkpoint(source)                          # the same checks as loading
+    payload = torch.load(Path(source), map_location="cpu", weights_only=True)
+    meta = json.loads(payload.get("meta") or "{}")
+    meta[CALIBRATION_KEY] = calibration.to_json()
+    payload["meta"] = json.dumps(meta)
+    out = Path(out)
+    if out.is_dir():
+        raise UserError(f"--out {out}: is a folder; give the new checkpoint's file name")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(out)
+    return out

@@ -31,8 +31,14 @@ from pydantic import Field
 
 from needle.config import StrictModel
 from needle.errors import UserError
+from needle.perception import redetect
+from needle.perception.calibration import IDENTITY, Calibration
 from needle.perception.model import MambaXCTrack, MotionQueue
-from needle.perception.types import TipObservation
+from needle.perception.types import NeedleAxis, TipObservation
+
+
+# The needle's distal direction (for the tip-end cue) is re-measured every this many trusted frames.
+DIRECTION_REFRESH_FRAMES = 15
 
 
 class TrackerConfig(StrictModel):
@@ -46,14 +52,50 @@ class TrackerConfig(StrictModel):
     # `needle bench tracker`), and the closed loop runs estimator, MPC and simulator beside the tracker.
     # The numba scan keeps its own 2 worker threads either way.
     threads: Optional[int] = Field(1, ge=1)
-    # Below this confidence the score map has no peak to trust (the tip is shadowed or out of the beam):
-    # the search region then coasts on the recent motion of the tip instead of jumping to a noise peak it
-    # could never come back from. The reported box is the coasted one, with the low confidence.
-    coast_below_confidence: float = Field(0.25, ge=0, le=1)
-    coast_history: int = Field(10, ge=1, description="frames of own motion averaged when coasting")
+    # A frame is "low" below this CALIBRATED confidence: the estimated probability that the tip is within
+    # the checkpoint calibration's correctness radius (1 mm). A checkpoint without calibration compares
+    # its raw score with it (and the tracker warns at load).
+    low_confidence: float = Field(0.5, ge=0, le=1)
+    # Coasting: while low, report the last trusted box moved by the motion of the last `coast_history`
+    # trusted frames (frozen when coasting starts), for at most `lost_after_frames` frames and never with
+    # its centre outside the image's valid (non-black) area; then "lost". Off by default: an evaluation
+    # must not hide a motion extrapolator inside the learned tracker.
+    coast: bool = False
+    coast_history: int = Field(10, ge=1, description="trusted frames whose mean motion is the coast velocity")
+    lost_after_frames: int = Field(15, ge=1, description="consecutive low frames before the status is lost")
+    # Re-detection: after `redetect_after` consecutive low frames (and every `redetect_every` low frames
+    # after that) search wider, over the whole frame at `redetect_scale` or along the caller's needle
+    # axis, and check up to `redetect_candidates` places with a forward pass each.
+    redetect: bool = True
+    redetect_after: int = Field(5, ge=1)
+    redetect_every: int = Field(5, ge=1)
+    redetect_candidates: int = Field(6, ge=1)
+    redetect_scale: float = Field(0.5, gt=0, le=1)
+    # A candidate replaces the current estimate only if its score (mean of calibrated confidence,
+    # template correlation and the tip-end cue, each in [0, 1]) beats the current one's by this much.
+    redetect_margin: float = Field(0.05, ge=0, le=1)
     # One dummy forward at the first init, so that JIT compilation / kernel-cache loading (numba,
     # CUDA) happens before the first real frame rather than as a ~1 s latency spike in the loop.
     warm_up: bool = True
+
+
+def uses_motion(model_config) -> bool:
+    """Whether a model reads the motion prompt (and so needs every frame of a sequence)."""
+    return model_config.motion_tokens > 0
+
+
+def require_every_frame(sequences, tracker_label: str) -> None:
+    """Refuse sparse exports for a tracker with a motion prompt: the prompt is one displacement per frame,
+    and a folder that stores every k-th frame would feed it k-frame displacements without a word."""
+    for sequence in sequences:
+        raw = np.asarray(sequence.raw_index)
+        steps = np.unique(np.diff(raw)) if len(raw) > 1 else np.array([1])
+        if sequence.frame_step > 1 or np.any(steps != 1):
+            step = sequence.frame_step if sequence.frame_step > 1 else int(steps.max())
+            raise UserError(f"sequence {sequence.name} stores one frame in {step} (meta.json frame_step "
+                            f"{sequence.frame_step}), but {tracker_label}'s motion prompt needs every frame: "
+                            "re-export it with `needle synth ... --frame-step 1`, or evaluate a tracker without "
+                            "motion (v4, ncc)")
 
 
 def _image_of(frame) -> tuple[np.ndarray, float, int]:
@@ -102,7 +144,8 @@ def box_from_crop(box, centre: tuple[float, float], side: float, size: int) -> t
 
 
 class Tracker:
-    def __init__(self, model: MambaXCTrack, config: TrackerConfig | None = None):
+    def __init__(self, model: MambaXCTrack, config: TrackerConfig | None = None,
+                 calibration: Calibration | None = None):
         self.config = config or TrackerConfig()
         device = self.config.device
         if device == "auto":
@@ -110,18 +153,35 @@ class Tracker:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.model_config = model.config
+        self.calibration = calibration or IDENTITY
         self.name = f"mambaxctrack-{model.config.name}"      # TipTracker protocol (perception/types.py)
         self.queue = MotionQueue(model.config.motion_length, model.config.motion)
         self._template_state = None
         self._warm = not self.config.warm_up
         self._box: tuple[float, float, float, float] | None = None
         self._side = 0.0
+        self._axis: NeedleAxis | None = None
+        self._reset_sequence_state()
+
+    def _reset_sequence_state(self) -> None:
+        self._corner = (0.0, 0.0)         # the last corner the motion prompt was given
+        self._trusted_frames = 0
+        self._low_run = 0                 # consecutive low frames
+        self._coast_velocity = None       # (dx, dy) px/frame, frozen at the start of a coast
+        self._mask = None                 # valid-image area of the init frame
+        self._matcher = None              # full-frame template matcher for re-detection
+        self._direction = None            # distal direction of the needle at init (unit vector) or None
+        self._scale = 1.0                 # tip box side / the reference box the image cues are written for
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, config: TrackerConfig | None = None) -> "Tracker":
-        from needle.perception.checkpoint import load_model
-        model, _ = load_model(path)
-        return cls(model, config)
+        from needle.perception.checkpoint import load_model, stored_calibration
+        model, meta = load_model(path)
+        return cls(model, config, stored_calibration(meta, path, warn=True))
+
+    @property
+    def uses_motion(self) -> bool:
+        return uses_motion(self.model_config)
 
     @contextmanager
     def _torch_threads(self):
@@ -140,6 +200,17 @@ class Tracker:
     def box(self):
         return self._box
 
+    @property
+    def search_side(self) -> float:
+        """Side (image px) of the search region, fixed at init."""
+        return self._side
+
+    def set_axis(self, axis: NeedleAxis | None) -> None:
+        """The needle's expected image line for re-detection (None: search the whole frame)."""
+        if axis is not None and not isinstance(axis, NeedleAxis):
+            raise UserError(f"tracker set_axis: expected a NeedleAxis or None, got {type(axis).__name__}")
+        self._axis = axis
+
     def _to_tensor(self, patch: np.ndarray) -> torch.Tensor:
         tensor = torch.from_numpy(patch).to(self.device, dtype=torch.float32).div_(255.0)
         tensor = tensor.view(1, 1, *patch.shape)
@@ -155,7 +226,8 @@ class Tracker:
         cfg, mcfg = self.config, self.model_config
         self._side = search_region_side((x, y, w, h), cfg)
         template_side = self._side * mcfg.template_size / mcfg.search_size
-        patch = crop(image, (x + w / 2, y + h / 2), template_side, mcfg.template_size)
+        centre = (x + w / 2, y + h / 2)
+        patch = crop(image, centre, template_side, mcfg.template_size)
         with torch.inference_mode(), self._torch_threads():
             self._template_state = self.model.prepare_template(self._to_tensor(patch))
             if not self._warm:
@@ -165,6 +237,14 @@ class Tracker:
                 self._warm = True
         self._box = (x, y, w, h)
         self.queue.reset(self._box)
+        self._reset_sequence_state()
+        self._corner = (x, y)
+        self._scale = math.sqrt(w * h) / redetect.REFERENCE_BOX_PX
+        if cfg.coast or cfg.redetect:
+            self._mask = redetect.valid_image_mask(image)
+        if cfg.redetect:
+            self._matcher = redetect.TemplateMatcher.from_frame(image, centre, template_side, cfg.redetect_scale)
+            self._direction = redetect.distal_direction(redetect.smooth(image, self._scale), centre, self._scale)
 
     @staticmethod
     def _keep_in_image(box, shape):
@@ -186,27 +266,138 @@ class Tracker:
         width, height = self._box[2], self._box[3]
         self._box = (x + w / 2 - width / 2, y + h / 2 - height / 2, width, height)
 
+    def locate(self, image: np.ndarray, centre: tuple[float, float],
+               motion: np.ndarray | None = None) -> tuple[tuple[float, float, float, float], float]:
+        """One forward pass with the search region centred on `centre` (image px), with the current
+        template and the tracker's motion prompt (or `motion`, a T x 2 descriptor); changes no state.
+        -> (box in image px, raw confidence)."""
+        mcfg = self.model_config
+        patch = crop(image, centre, self._side, mcfg.search_size)
+        if mcfg.motion_tokens:
+            descriptor = self.queue.descriptor() if motion is None else np.asarray(motion, dtype=np.float32)
+            motion = torch.from_numpy(np.ascontiguousarray(descriptor)).to(self.device).unsqueeze(0)
+        else:
+            motion = None
+        with torch.inference_mode(), self._torch_threads():
+            maps = self.model.track_maps(self._template_state, self._to_tensor(patch), motion)
+            boxes, confidence = self.model.decode(maps)
+        bx, by, bw, bh = box_from_crop(boxes[0].tolist(), centre, self._side, mcfg.search_size)
+        return (bx, by, max(bw, 1e-3), max(bh, 1e-3)), float(confidence[0])
+
     def track(self, frame) -> TipObservation:
         if self._template_state is None:
             raise UserError("tracker: call init(frame, box) before track(frame)")
         start = time.perf_counter()
         image, t_acquired, index = _image_of(frame)
-        mcfg = self.model_config
+        cfg = self.config
         x, y, w, h = self._box
-        centre = (x + w / 2, y + h / 2)
-        patch = crop(image, centre, self._side, mcfg.search_size)
-        motion = None
-        if mcfg.motion_tokens:
-            motion = torch.from_numpy(self.queue.descriptor()).to(self.device).unsqueeze(0)
-        with torch.inference_mode(), self._torch_threads():
-            maps = self.model.track_maps(self._template_state, self._to_tensor(patch), motion)
-            boxes, confidence = self.model.decode(maps)
-        bx, by, bw, bh = box_from_crop(boxes[0].tolist(), centre, self._side, mcfg.search_size)
-        box = (bx, by, max(bw, 1e-3), max(bh, 1e-3))
-        if float(confidence[0]) < self.config.coast_below_confidence:
-            dx, dy = self.queue.recent_displacement(self.config.coast_history)
-            box = (x + dx, y + dy, w, h)
+        box, raw = self.locate(image, (x + w / 2, y + h / 2))
+        confidence = self.calibration.apply(raw)
+        if confidence >= cfg.low_confidence:
+            status = "tracking"
+            self._low_run, self._coast_velocity = 0, None
+        else:
+            self._low_run += 1
+            found = self._redetect(image, box, confidence) if self._redetect_due() else None
+            if found is not None:
+                box, raw, confidence = found
+                status = "redetected"
+                if confidence >= cfg.low_confidence:
+                    self._low_run, self._coast_velocity = 0, None
+            elif cfg.coast:
+                box, status = self._coast(image.shape)
+            else:
+                status = "lost" if self._low_run > cfg.lost_after_frames else "low"
+        trusted = confidence >= cfg.low_confidence
+        # The motion prompt hears only what the model saw with confidence: other frames (low, coasted,
+        # lost) repeat the last trusted corner, i.e. "no motion", so neither a coasted box nor a noise
+        # peak can drive the model along its own extrapolation (the walk up the shaft).
+        if trusted:
+            self._corner = (box[0], box[1])
+            self._trusted_frames += 1
+            if self._matcher is not None and self._trusted_frames % DIRECTION_REFRESH_FRAMES == 0:
+                self._refresh_direction(image, box)
+        self.queue.push((*self._corner, box[2], box[3]))
         self._box = self._keep_in_image(box, image.shape)
-        self.queue.push(box)
-        return TipObservation(t_acquired=t_acquired, box=box, confidence=float(confidence[0]),
-                              latency=time.perf_counter() - start, frame_index=index)
+        return TipObservation(t_acquired=t_acquired, box=box, confidence=float(confidence),
+                              latency=time.perf_counter() - start, frame_index=index,
+                              raw_confidence=float(raw), status=status)
+
+    def _coast(self, shape) -> tuple[tuple[float, float, float, float], str]:
+        """Bounded coasting: the box that was reported last (trusted or coasted) moved by the frozen
+        velocity of the trusted history, while allowed; otherwise held in place as "lost"."""
+        cfg = self.config
+        x, y, w, h = self._box
+        if self._coast_velocity is None:
+            self._coast_velocity = self.queue.recent_displacement(cfg.coast_history) if self._low_run == 1 else (0.0, 0.0)
+        moved = (x + self._coast_velocity[0], y + self._coast_velocity[1], w, h)
+        centre = (moved[0] + w / 2, moved[1] + h / 2)
+        in_view = 0 <= centre[0] < shape[1] and 0 <= centre[1] < shape[0] and \
+            (self._mask is None or redetect.inside(self._mask, centre))
+        if self._low_run <= cfg.lost_after_frames and in_view:
+            return moved, "coasting"
+        self._coast_velocity = (0.0, 0.0)     # once stopped, a coast never resumes until the tip is seen
+        self._low_run = max(self._low_run, cfg.lost_after_frames)
+        return (x, y, w, h), "lost"
+
+    def _refresh_direction(self, image: np.ndarray, box) -> None:
+        """Re-estimate the needle's distal direction at a trusted tip (at init the shaft may be only a few
+        px long). Kept as it was where no line is seen."""
+        centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
+        window, local = redetect.smooth_window(image, centre, self._side, self._scale)
+        found = redetect.distal_direction(window, local, self._scale)
+        if found is not None:
+            self._direction = found
+
+    def _redetect_due(self) -> bool:
+        cfg = self.config
+        return cfg.redetect and self._matcher is not None and self._low_run >= cfg.redetect_after and \
+            (self._low_run - cfg.redetect_after) % cfg.redetect_every == 0
+
+    def _redetect(self, image, current_box, current_confidence):
+        """Search wider and return (box, raw, calibrated) of a better place than the current estimate, or
+        None. Candidates: the template's best matches over the whole frame at reduced scale (within a
+        band around the needle axis when one is set), the distal end of the bright line along the axis,
+        and the current estimate itself; each one is first moved along the needle to the distal end of
+        its bright line (the tip is where the line stops, not any point on it), then checked with a
+        forward pass and scored by the mean of calibrated confidence, template correlation and the
+        tip-end cue."""
+        cfg = self.config
+        smoothed = redetect.smooth(image, self._scale)
+        direction = redetect.axis_direction(self._axis) if self._axis is not None else self._direction
+        response = self._matcher.response(image)
+        separation = self._side / 4
+        # in order of trust: the axis' line end, the current estimate, then the template's matches
+        starts = [(current_box[0] + current_box[2] / 2, current_box[1] + current_box[3] / 2)]
+        if self._axis is not None:
+            end = redetect.axis_line_end(smoothed, self._axis, self._scale, self._mask)
+            if end is not None:
+                starts.insert(0, end)
+        starts += [(u, v) for u, v, _ in self._matcher.peaks(
+            response, cfg.redetect_candidates, separation, self._mask, self._axis, band_px=self._side / 2)]
+
+        def score(box, confidence) -> float:
+            centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
+            match = max(self._matcher.value_at(response, centre), 0.0)
+            tip_cue = redetect.endness(smoothed, centre, direction, self._scale) if direction is not None else 0.5
+            return (confidence + match + tip_cue) / 3.0
+
+        best, best_score = None, score(current_box, current_confidence)
+        baseline = best_score
+        seen: list[tuple[float, float]] = []
+        for point in starts:
+            if direction is not None:
+                point = redetect.distal_end(smoothed, point, direction, self._scale, self._mask)
+            if any(math.dist(point, p) < separation / 2 for p in seen):
+                continue
+            seen.append(point)
+            if len(seen) > cfg.redetect_candidates:
+                break
+            box, raw = self.locate(image, point)
+            confidence = self.calibration.apply(raw)
+            value = score(box, confidence)
+            if value > best_score:
+                best, best_score = (box, raw, confidence), value
+        if best is None or best_score < baseline + cfg.redetect_margin:
+            return None
+        return best
