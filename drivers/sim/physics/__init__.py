@@ -1,0 +1,16 @@
+"""A second, physically based B-mode image formation, kept for evaluation only (nothing trains on it).
+
+It stands in for a scanner the tracker has never seen: the same world and kinematics (so the ground
+truth comes for free), but images formed from first principles instead of the fast renderer's
+precomputed speckle textures.
+
+  pulse.py         the two-way pulse: a Gaussian-modulated sinusoid, its spectrum and analytic widths
+  arrays.py        transducer geometry: linear and convex arrays, transmits, receive aperture
+  scatterers.py    point scatterers fixed to the tissue (speckle, echogenicity, structures) and the
+                   needle (diffuse scatterers + a coherent line that reflects specularly)
+  rf.py            per-element RF synthesis, Hilbert transform to baseband IQ
+  beamform.py      delay-and-sum with dynamic receive apodisation, coherent compounding, envelope
+  scan_convert.py  log compression and scan conversion to the display (black outside a convex fan)
+  renderer.py      `PhysicsRenderer`: the class `needle synth --renderer physics` uses
+  bench.py         frames/s against the fast renderer in the same run; PSF figures
+"""
