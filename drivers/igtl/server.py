@@ -3,7 +3,10 @@
 - TRANSFORM `NeedleTipToReference`: 4x4, translation = tip in W (the reference frame), millimetres
   as OpenIGTLink/Slicer expect; rotation = identity, or the needle direction as the z axis if given,
 - STRING `TrackingStatus`: tracking / searching / lost (+ anything the caller adds),
+- STRING `ControllerMode` (during a run): the supervisor's mode,
 - IMAGE `AnnotatedImage` (optional): the frame with overlays, spacing in mm.
+
+`TipPublisher` serves any number of clients, newest message per device only (latest_server.py).
 
 pyigtl's OpenIGTLinkServer binds 127.0.0.1 by default, but any other address goes through a
 network-interface lookup, and it installs process-wide SIGINT/SIGTERM handlers (which fails outside
@@ -21,6 +24,7 @@ from pydantic import Field
 from pyigtl.comm import OpenIGTLinkBase, TCPRequestHandler
 
 from needle.config import StrictModel
+from needle.drivers.igtl.latest_server import LatestMessageServer
 from needle.errors import UserError
 
 
@@ -31,6 +35,8 @@ class IgtlServerConfig(StrictModel):
     status_device: str = "TrackingStatus"
     image_device: str = "AnnotatedImage"
     send_image: bool = False
+    mode_device: str = Field("ControllerMode", description="STRING with the supervisor's mode during a run")
+    idle_timeout: float = Field(5.0, gt=0, description="s a client may leave data unread before it is dropped")
 
 
 class BoundIgtlServer(pyigtl.OpenIGTLinkServer):
@@ -77,12 +83,13 @@ def image_message(image: np.ndarray, spacing_m: tuple[float, float], device: str
 
 
 class TipPublisher:
-    """Publishes tip estimates (and optionally annotated images) to connected OpenIGTLink clients.
-    Messages are queued, never waited on: a slow or absent Slicer cannot stall the control loop."""
+    """Publishes tip estimates, status strings (and optionally annotated images) to every connected
+    OpenIGTLink client (3D Slicer), newest message per device only. Never waits on a client: a slow
+    or absent Slicer cannot stall the control loop."""
 
     def __init__(self, config: IgtlServerConfig | None = None):
         self.config = config or IgtlServerConfig()
-        self.server = BoundIgtlServer(self.config.host, self.config.port)
+        self.server = LatestMessageServer(self.config.host, self.config.port, self.config.idle_timeout)
         self.sent = 0
 
     @property
@@ -91,26 +98,30 @@ class TipPublisher:
 
     @property
     def connected(self) -> bool:
-        return self.server.is_connected()
+        return self.server.client_count > 0
+
+    def _publish(self, message) -> None:
+        self.server.publish(message.device_name, message.pack())
+        self.sent += 1
 
     def publish_tip(self, tip_world, status: str, direction=None, timestamp: Optional[float] = None) -> None:
         """`tip_world`: (3,) metres in W; `status`: e.g. control.types.TrackingStatus value."""
         c = self.config
-        self.server.send_message(pyigtl.TransformMessage(tip_matrix(tip_world, direction), timestamp=timestamp,
-                                                         device_name=c.tip_device), wait=False)
-        self.server.send_message(pyigtl.StringMessage(str(getattr(status, "value", status)), timestamp=timestamp,
-                                                      device_name=c.status_device), wait=False)
-        self.sent += 2
+        self._publish(pyigtl.TransformMessage(tip_matrix(tip_world, direction), timestamp=timestamp,
+                                              device_name=c.tip_device))
+        self.publish_status(str(getattr(status, "value", status)), timestamp=timestamp)
+
+    def publish_status(self, text: str, device: Optional[str] = None, timestamp: Optional[float] = None) -> None:
+        self._publish(pyigtl.StringMessage(text, timestamp=timestamp, device_name=device or self.config.status_device))
 
     def publish_image(self, image: np.ndarray, spacing_m: tuple[float, float],
                       timestamp: Optional[float] = None) -> None:
         if not self.config.send_image:
             return
-        self.server.send_message(image_message(image, spacing_m, self.config.image_device, timestamp), wait=False)
-        self.sent += 1
+        self._publish(image_message(image, spacing_m, self.config.image_device, timestamp))
 
     def close(self) -> None:
-        self.server.stop()
+        self.server.close()
 
     def __enter__(self):
         return self

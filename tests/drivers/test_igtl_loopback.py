@@ -31,6 +31,10 @@ def _wait(predicate, timeout=5.0):
     return predicate()
 
 
+def _stream_codes(source):
+    return [e.code for e in source.events if e.code.startswith("STREAM_")]
+
+
 def test_plus_like_stream_arrives_as_frames_with_probe_pose():
     with PlusLikeServer(port=0) as plus:
         source = OpenIGTLinkSource(IgtlSourceConfig(port=plus.port, stall_timeout=0.3, read_timeout=2.0))
@@ -56,10 +60,10 @@ def test_plus_like_stream_arrives_as_frames_with_probe_pose():
             # the stream stops: a stall is detected by timeout and reported once
             assert source.read(timeout=0.5) is None
             assert source.stalled
-            assert [e.code for e in source.events] == ["STREAM_STALLED"]
+            assert _stream_codes(source) == ["STREAM_STALLED"]
             plus.send(_frame(5))
             assert source.read(timeout=2.0) is not None
-            assert [e.code for e in source.events] == ["STREAM_STALLED", "STREAM_RESUMED"]
+            assert _stream_codes(source) == ["STREAM_STALLED", "STREAM_RESUMED"]
         finally:
             source.close()
 
@@ -67,10 +71,10 @@ def test_plus_like_stream_arrives_as_frames_with_probe_pose():
 def test_tip_publisher_reaches_a_pyigtl_client():
     publisher = TipPublisher(IgtlServerConfig(port=0, send_image=True))
     try:
-        assert publisher.server.server_address[0] == "127.0.0.1"
+        assert publisher.server.host == "127.0.0.1"
         client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=publisher.port)
         try:
-            assert _wait(publisher.server.is_connected)
+            assert _wait(lambda: publisher.connected)
             publisher.publish_tip([0.01, -0.002, 0.045], "tracking", direction=[0.0, 0.5, 0.866])
             transform = client.wait_for_message("NeedleTipToReference", timeout=5)
             status = client.wait_for_message("TrackingStatus", timeout=5)
