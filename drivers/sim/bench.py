@@ -5,10 +5,17 @@ moves in elevation, so the tissue plane is re-blended every frame): frames/s of 
 step + snapshot + ground truth + render), and the one-off texture precompute time. As a baseline
 measured in the same run: a naive renderer that draws fresh speckle per frame (complex noise,
 Fourier-domain PSF, log compression), to show what the precomputed tissue textures buy.
+
+Domain-randomised imaging at the same 492 x 856 display: `randomised-linear/...` and
+`randomised-convex/...` render hard-test sequences (drawn speckle grain and display settings,
+tissue-fixed distractors, probe sway; convex adds the polar beam grid and scan conversion), each
+with `vs_fixed_imaging`: its frames/s over the un-randomised renderer's on the same medium and case,
+measured in the same run.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
@@ -30,6 +37,19 @@ def _naive_frame(rng: np.random.Generator, height: int, width: int) -> np.ndarra
     return np.clip(46 + 49 * np.log10(np.maximum(power, 1e-6)), 0, 255).astype(np.uint8)
 
 
+def _randomised(sequence, probe_kind: str):
+    """A hard-test plan redrawn with a probe of the given kind, shown on the paper's 492 x 856 display."""
+    from needle.drivers.sim.imaging import ImagingRanges
+    from needle.drivers.sim.sequences import plan
+    from needle.drivers.sim.world import ImageConfig
+
+    setup = sequence.setup.model_copy(update={"imaging": "randomised", "conditions": "hard"})
+    ranges = ImagingRanges(convex_fraction=1.0 if probe_kind == "convex" else 0.0)
+    drawn = plan(setup, ranges=ranges)
+    image = ImageConfig(probe=drawn.world.image.probe)   # 856 x 492 px over 260 x 150 mm
+    return dataclasses.replace(drawn, world=drawn.world.model_copy(update={"image": image}))
+
+
 def run(args: argparse.Namespace) -> dict:
     from needle.drivers.sim.render import Renderer
     from needle.drivers.sim.sequences import SequenceSetup, frames, plan
@@ -37,12 +57,17 @@ def run(args: argparse.Namespace) -> dict:
     count = args.frames or (40 if getattr(args, "quick", False) else 300)
     seed = getattr(args, "seed", 0)
     figures: dict = {}
-    for medium, case in [(m, c) for m in ("phantom", "tissue") for c in ("in_plane_moving", "out_of_plane")]:
+    cases = [(m, c) for m in ("phantom", "tissue") for c in ("in_plane_moving", "out_of_plane")]
+    runs = [("", m, c) for m, c in cases] + [(f"randomised-{kind}/", m, c) for kind in ("linear", "convex")
+                                             for m, c in cases]
+    for prefix, medium, case in runs:
         sequence = plan(SequenceSetup(medium=medium, case=case, angle_deg=30.0, speed=1e-3,
                                       seed=seed, occlusions=((1.0, 2.0),)))
+        if prefix:
+            sequence = _randomised(sequence, prefix.split("-")[1].rstrip("/"))
         geometry = sequence.world.image.geometry()
         started = time.perf_counter()
-        renderer = Renderer(geometry, sequence.medium, seed=sequence.render_seed)
+        renderer = Renderer(geometry, sequence.medium, seed=sequence.render_seed, probe=sequence.world.image.probe)
         precompute = time.perf_counter() - started
         scenes = []
         started = time.perf_counter()
@@ -58,7 +83,7 @@ def run(args: argparse.Namespace) -> dict:
             for scene in scenes:
                 renderer.render(scene)
             best = min(best, (time.perf_counter() - started) / count)
-        figures[f"{medium}/{case}"] = {
+        figures[f"{prefix}{medium}/{case}"] = {
             "image": f"{geometry.height_px}x{geometry.width_px}",
             "render_fps": 1.0 / best,
             "render_ms": best * 1e3,
@@ -67,6 +92,9 @@ def run(args: argparse.Namespace) -> dict:
             "texture_precompute_s": precompute,
             "frames": count,
         }
+        if prefix:
+            figures[f"{prefix}{medium}/{case}"]["vs_fixed_imaging"] = \
+                (1.0 / best) / figures[f"{medium}/{case}"]["render_fps"]
     rng = np.random.default_rng(seed)
     naive_count = max(5, count // 10)
     started = time.perf_counter()
@@ -78,4 +106,6 @@ def run(args: argparse.Namespace) -> dict:
         if key != "baseline_naive_speckle_per_frame":
             value["speedup_vs_naive"] = value["render_fps"] * naive
     figures["target_fps"] = 100.0
+    figures["slowest_fps"] = min(v["render_fps"] for k, v in figures.items()
+                                 if isinstance(v, dict) and "/" in k and "naive" not in k)
     return figures

@@ -106,7 +106,7 @@ PRESETS: dict[str, Callable[[int], ExportPreset]] = {"quick": quick_preset, "pap
 def physics_renderer_class():
     """The physics-based renderer's class, or a UserError saying why it cannot be used."""
     try:
-        from needle.drivers.sim.physics import PhysicsRenderer
+        from needle.drivers.sim.physics.renderer import PhysicsRenderer
     except ImportError as error:
         raise UserError(f"--renderer physics: the physics-based renderer is not available ({error}); "
                         "use --renderer fast") from None
@@ -118,7 +118,8 @@ def make_renderer(kind: RendererKind, sequence: SequencePlan, world):
     if kind == "fast":
         return Renderer(world.geometry, sequence.medium, seed=sequence.render_seed, probe=world.config.image.probe)
     if kind == "physics":
-        return physics_renderer_class().for_world(world, seed=sequence.render_seed)
+        return physics_renderer_class().for_world(world, seed=sequence.render_seed, medium=sequence.medium,
+                                                  imaging=sequence.imaging)
     raise ValueError(f"renderer {kind!r}: allowed fast, physics")
 
 

@@ -42,6 +42,7 @@ class ImagingRanges(StrictModel):
     size_px: tuple[int, int] = Field((300, 900), description="frame width and height limits, px")
     linear_depth_mm: Range = Field((35.0, 100.0), description="linear probe imaging depth, mm")
     linear_width_mm: Range = Field((35.0, 130.0), description="linear probe field of view, mm")
+    linear_aspect: Range = Field((0.7, 2.2), description="linear frame width / height (the width is clipped to it)")
     convex_depth_mm: Range = Field((60.0, 160.0), description="convex probe imaging depth below the face, mm")
     convex_radius_mm: Range = Field((20.0, 60.0), description="convex face radius, mm")
     convex_sector_deg: Range = Field((50.0, 80.0), description="convex opening angle, deg")
@@ -49,7 +50,7 @@ class ImagingRanges(StrictModel):
     psf_lateral_px: Range = Field((1.1, 4.5), description="speckle grain: lateral PSF sigma, display px")
     dynamic_range_db: Range = (40.0, 70.0)
     gain_db: Range = (-6.0, 6.0)
-    tgc_compensation: Range = Field((0.5, 1.0), description="fraction of the attenuation the TGC restores")
+    tgc_compensation: Range = Field((0.7, 1.0), description="fraction of the attenuation the TGC restores")
     noise_db: Range = Field((-45.0, -25.0), description="electronic noise before TGC")
     blur_px: Range = Field((0.0, 1.2), description="display smoothing sigma, px (0 on a third of sequences)")
     shaft_db: Range = Field((24.0, 38.0), description="specular shaft echo at normal incidence")
@@ -135,7 +136,9 @@ def _size_and_spacing(rng: np.random.Generator, ranges: ImagingRanges, width_m: 
 
 def draw_imaging(rng: np.random.Generator, ranges: ImagingRanges | None = None) -> Imaging:
     r = ranges or ImagingRanges()
-    u = lambda bounds: float(rng.uniform(*bounds))  # noqa: E731
+    def u(bounds: Range) -> float:
+        return float(rng.uniform(*bounds))
+
     if rng.random() < r.convex_fraction:
         radius = u(r.convex_radius_mm) * 1e-3
         half = math.radians(u(r.convex_sector_deg)) / 2.0
@@ -146,6 +149,7 @@ def draw_imaging(rng: np.random.Generator, ranges: ImagingRanges | None = None) 
     else:
         probe = ProbeGeometry(kind="linear")
         height_m, width_m = u(r.linear_depth_mm) * 1e-3, u(r.linear_width_mm) * 1e-3
+        width_m = float(np.clip(width_m, r.linear_aspect[0] * height_m, r.linear_aspect[1] * height_m))
     width, height, spacing = _size_and_spacing(rng, r, width_m, height_m)
     gauge = int(rng.integers(r.gauge[0], r.gauge[1] + 1))
     shaft = u(r.shaft_db) + 10.0 * math.log10(GAUGE_OD[gauge] / GAUGE_OD[18])  # thinner: weaker echo

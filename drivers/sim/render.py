@@ -43,6 +43,7 @@ from needle.drivers.types import Frame
 from needle.geometry import ImageGeometry
 
 _LN10 = math.log(10.0)
+BAKED_SHEET_EXTENT = 0.5   # m: sheets at least this wide in elevation are fixed in the tissue texture
 
 
 def _db(value_db: float) -> float:
@@ -89,9 +90,9 @@ class Renderer:
             # maps; the 8-bit result is scan-converted back with fixed maps
             x, z = scan.grid_centres_probe()
             u, v = scan.pixel_coordinates(x, z)
-            self._grid_from_window = cv2.convertMaps((u - 0.5).astype(np.float32), (v - 0.5).astype(np.float32),
-                                                     cv2.CV_16SC2)
-            self._display_maps = cv2.convertMaps(*scan.display_maps(), cv2.CV_16SC2)
+            # (float maps: faster here than OpenCV's fixed-point ones)
+            self._grid_from_window = ((u - 0.5).astype(np.float32), (v - 0.5).astype(np.float32))
+            self._display_maps = scan.display_maps()
         echo = self._echogenicity(rng)
         slabs = [self._speckle_slab(rng) for _ in range(self.slab_count)]
         # per slab k: echo-weighted |Z_k|^2 and 2 Re(Z_k conj Z_k+1) (cross term with the next slab)
@@ -99,6 +100,7 @@ class Renderer:
         self.slab_cross = [echo * 2.0 * (slabs[k].real * slabs[(k + 1) % self.slab_count].real
                                          + slabs[k].imag * slabs[(k + 1) % self.slab_count].imag)
                            for k in range(self.slab_count)]
+        self._baked: tuple[Structures, np.ndarray | None] = (Structures(), None)  # sheets in the textures
         self._blend_key: tuple[int, float] | None = None
         self._blended = np.empty((rows, cols), np.float32)
         # electronic noise: a precomputed field (already scaled by the noise's row gain) read at a
@@ -223,6 +225,8 @@ class Renderer:
         rng = np.random.default_rng([self.seed, int(round(scene.t * 1e4)) & 0xFFFFFFFF])
         ox, oy, oz = scene.tissue_offset
         probe = scene.probe
+        if scene.structures is not self._baked[0]:
+            self._bake_sheets(scene.structures)
         tissue = self._tissue_at_elevation(probe.y - oy)
         # tissue-frame offset of the probe, in texture pixels
         dx, dz = (probe.x - ox) / g.spacing_x, (probe.z - oz) / g.spacing_z
@@ -254,6 +258,35 @@ class Renderer:
             image = cv2.remap(image, *self._display_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                               borderValue=0)
         return image
+
+    def _bake_sheets(self, structures: Structures) -> None:
+        """Sheets that extend through the whole elevation range are fixed in the tissue texture (once
+        per set of structures), so they cost nothing per frame; finite ones are drawn per frame."""
+        old_structures, old = self._baked
+        new = None
+        g, lay = self.geometry, self.layout
+        for sheet in structures.sheets:
+            if sheet.half_extent_y < BAKED_SHEET_EXTENT:
+                continue
+            (xa, za), (xb, zb) = sheet.start, sheet.end
+            n = max(2, int(math.hypot((xb - xa) / g.spacing_x, (zb - za) / g.spacing_z) * 2))
+            t = np.linspace(0.0, 1.0, n)
+            cols = np.floor((xa + t * (xb - xa) - lay.x0) / g.spacing_x).astype(int) % lay.cols
+            rows = np.floor((za + t * (zb - za) - lay.z0) / g.spacing_z).astype(int)
+            keep = (rows >= 0) & (rows < lay.rows)
+            mask = np.zeros((lay.rows, lay.cols), np.float32)
+            mask[rows[keep], cols[keep]] = 1.0
+            sigma = max(0.6, 0.5 * sheet.thickness / g.spacing_z)
+            mask = cv2.GaussianBlur(mask, (0, 0), sigmaX=0.8, sigmaY=sigma)
+            mask /= max(float(mask.max()), 1e-6)
+            factor = 1.0 + (_db(sheet.level_db) - 1.0) * mask
+            new = factor if new is None else new * factor
+        if old is not None or new is not None:
+            change = (new if new is not None else 1.0) / (old if old is not None else 1.0)
+            for texture in self.slab_power + self.slab_cross:
+                texture *= change
+            self._blend_key = None
+        self._baked = (structures, new)
 
     def _tissue_at_elevation(self, y: float) -> np.ndarray:
         """Echo power texture of the tissue plane at elevation y (tissue frame): the two nearest slabs
@@ -367,6 +400,8 @@ class _StructureLayer:
             level_db = cyst.echo_db * inside + cyst.enhancement_db * below
             power[r0:r1, c0:c1] *= np.power(10.0, level_db / 10.0).astype(np.float32)
         for sheet in self.s.sheets:
+            if sheet.half_extent_y >= BAKED_SHEET_EXTENT:
+                continue                      # already in the tissue texture
             dy = abs(sheet.y_centre + self.to_probe[1])
             if dy > sheet.half_extent_y + self.half_width:
                 continue
@@ -519,8 +554,15 @@ class _NeedleLayer:
         # reverberations at the wall spacing instead
         comet = np.zeros_like(splat)
         if self.tip_visible:
-            centre = (int(round(self.tip_uv[0] - 0.5)) - self.c0, int(round(self.tip_uv[1] - 0.5)) - self.r0)
-            cv2.ellipse(comet, centre, (2, 1), 0.0, 0.0, 360.0, float(self.tip_level), thickness=-1)
+            # the bevel's echo: a small flat-topped blob centred on the tip to sub-pixel accuracy
+            cu, cv = self.tip_uv[0] - 0.5 - self.c0, self.tip_uv[1] - 0.5 - self.r0   # pixel-index coordinates
+            u0, u1 = max(0, int(math.floor(cu)) - 3), min(w, int(math.floor(cu)) + 5)
+            v0, v1 = max(0, int(math.floor(cv)) - 2), min(h, int(math.floor(cv)) + 4)
+            if u1 > u0 and v1 > v0:
+                du = (np.arange(u0, u1, dtype=np.float32) - cu)[None, :] / 2.0
+                dv = (np.arange(v0, v1, dtype=np.float32) - cv)[:, None] / 1.2
+                blob = np.clip(1.6 - (du * du + dv * dv), 0.0, 1.0)
+                comet[v0:v1, u0:u1] = np.maximum(comet[v0:v1, u0:u1], float(self.tip_level) * blob)
         if self.cross_section:
             comet += splat
         splat = np.maximum(splat, comet)
