@@ -31,6 +31,7 @@ from needle.control.model import ImagingModel
 from needle.control.supervisor import Mode, Trigger
 from needle.control.types import TrackingStatus
 from needle.drivers.can.clock import SimClock, WallClock
+from needle.drivers.igtl.run_stream import RunStream
 from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault, Severity
@@ -108,6 +109,8 @@ class ClosedLoopRun:
         self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event,
                                 estimator=scenario.compare.estimator)
         self.loop.set_homed(True)
+        # the OpenIGTLink port is taken before the drives are: a port in use leaves nothing half open
+        self.igtl = None if scenario.igtl is None else RunStream(scenario.igtl, self.control_config.needle.direction)
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
         self.tracker = self._tracker()
@@ -247,6 +250,8 @@ class ClosedLoopRun:
                 gc.unfreeze()
             self.stages.close()
             self.source.close()
+            if self.igtl is not None:
+                self.igtl.close()
             if self.realtime:
                 self.tracker.close()
             metrics = self.recorder.close(end_reason)
@@ -375,6 +380,8 @@ class ClosedLoopRun:
         self.recorder.timing("mpc", step.mpc.solve_time)
         self.recorder.journal("plan", t, {"mode": step.mode.value})
         self.recorder.frame(t, frame, observation, step, truth, self.world)
+        if self.igtl is not None:
+            self.igtl.publish(step)
         if self.scenario.tracker.recentre_when_lost and step.estimate is not None \
                 and step.estimate.status is not TrackingStatus.TRACKING and frame is not None:
             pose = self.world.probe_pose() if frame.probe_pose is None else frame.probe_pose

@@ -19,6 +19,7 @@ from needle.control.simulated_tracker import SimulatedTrackerConfig
 from needle.drivers.can.config import AxisDriveSection, default_node_id
 from needle.drivers.sim.world import WorldConfig
 from needle.drivers.types import AXES
+from needle.drivers.igtl.server import IgtlServerConfig
 from needle.drivers.us_source.config import SourceConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent
@@ -139,6 +140,9 @@ class Scenario(StrictModel):
     compare: ComparisonSection = ComparisonSection()
     injections: tuple[Injection, ...] = ()
     output: OutputSection = OutputSection()
+    igtl: Optional[IgtlServerConfig] = Field(None, description="stream the tip estimate, tracking status and "
+                                             "controller mode to 3D Slicer over OpenIGTLink during the run "
+                                             "([igtl] port = 18945; needle run --igtl-port N)")
 
     @model_validator(mode="after")
     def _mock_process_needs(self):

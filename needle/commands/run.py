@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_seed(parser, default=None)
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="cut the run after S seconds")
     parser.add_argument("--no-video", action="store_true", help="skip the overlay video")
+    parser.add_argument("--igtl-port", type=int, default=None, metavar="N",
+                        help="stream the tip, tracking status and controller mode over OpenIGTLink on 127.0.0.1:N "
+                             "during the run (3D Slicer: OpenIGTLinkIF client to that port)")
     add_json(parser)
 
 
@@ -45,6 +48,12 @@ def apply_overrides(scenario, args):
         updates["seed"] = args.seed
     if args.duration is not None:
         updates["clock"] = scenario.clock.model_copy(update={"duration": args.duration})
+    if getattr(args, "igtl_port", None) is not None:
+        from needle.config import validate
+        from needle.drivers.igtl.server import IgtlServerConfig
+
+        base = (scenario.igtl or IgtlServerConfig()).model_dump()
+        updates["igtl"] = validate(IgtlServerConfig, {**base, "port": args.igtl_port}, source="--igtl-port")
     if args.no_video:
         updates["output"] = scenario.output.model_copy(update={"video": False})
     return scenario.model_copy(update=updates) if updates else scenario
