@@ -11,6 +11,9 @@ precomputed speckle textures.
   rf.py            per-element RF synthesis, Hilbert transform to baseband IQ
   beamform.py      delay-and-sum with dynamic receive apodisation, coherent compounding, envelope
   scan_convert.py  log compression and scan conversion to the display (black outside a convex fan)
+  shadows.py       shadows and enhancement along the beams behind bodies
+  calibration.py   the point response along depth: speckle normalisation, dB levels -> amplitudes
   renderer.py      `PhysicsRenderer`: the class `needle synth --renderer physics` uses
+  presets.py       the physics scanner's default display geometries (linear, convex)
   bench.py         frames/s against the fast renderer in the same run; PSF figures
 """

@@ -98,6 +98,14 @@ def measure_noise_response(synth: RFSynthesizer, former: Beamformer, rng: np.ran
     return np.maximum(np.convolve(padded, kernel, mode="same")[width:-width], 1e-30)
 
 
+def analytic_widths(array, ranges) -> tuple[float, np.ndarray]:
+    """(axial, lateral at each range) -6 dB widths of a point, m, from first principles: the pulse
+    envelope's FWHM times c/2, and the Hann-apodised receive aperture's main lobe, 2.00 lambda z / D
+    with D = 2 x half-aperture (unfocused transmit: the receive alone focuses laterally)."""
+    r = np.asarray(ranges, float)
+    return array.pulse.axial_fwhm(array.c), array.wavelength * r / array.half_aperture(r)
+
+
 @dataclass(frozen=True)
 class Levels:
     """dB levels over unit speckle -> scatterer amplitudes, and the speckle normalisation per range."""

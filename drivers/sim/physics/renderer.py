@@ -34,6 +34,10 @@ from needle.geometry import ImageGeometry
 _ELEVATION_POWER_INTEGRAL = math.sqrt(math.pi / (4.0 * math.log(10.0)))  # int beam_profile dy / half-width
 _MARGIN = 3e-3          # m of scatterers kept beyond the beam grid (their PSF tails reach in)
 _EDGE_DB = 16.0         # occluder's bright upper surface
+# scatterers per resolution cell (axial x lateral -6 dB widths x effective slice thickness) at the
+# medium's scatterer_density of 1: phantom (0.5) 5, tissue (0.25) 2.5, sparse enough to leave the
+# tissue's speckle somewhat granular, dense enough for the phantom's to be fully developed
+_SCATTERERS_PER_CELL = 10.0
 
 
 class PhysicsRenderer:
@@ -57,11 +61,14 @@ class PhysicsRenderer:
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0xF1E1D]))
         self.response = measure_point_response(self.synth, grid)
         self.design_half_width = float(beam_half_width)
-        per_cell = scatterers_per_cell if scatterers_per_cell is not None else 10.0 * medium.scatterer_density
+        # the medium's nominal density sets what "unit echogenicity" means (levels are relative to it);
+        # `scatterers_per_cell` only changes how many scatterers there are (0: an anechoic medium)
+        nominal = _SCATTERERS_PER_CELL * medium.scatterer_density
+        per_cell = nominal if scatterers_per_cell is None else float(scatterers_per_cell)
         thickness = _ELEVATION_POWER_INTEGRAL * self.design_half_width
         cell = float(np.median(self.response.axial_fwhm) * np.median(self.response.lateral_fwhm)) * thickness
         self.density = per_cell / cell                                   # scatterers per m^3
-        self.levels = Levels(self.response, self.density * thickness, array.foot_and_range)
+        self.levels = Levels(self.response, nominal / cell * thickness, array.foot_and_range)
         m = medium
         ranges = grid.ranges
         depth_cm = ranges * 100.0
