@@ -8,7 +8,9 @@ result_dir=<out>/results):
         <sequence>_001_confidence.value   the tracker's confidence per frame; line 1 is empty (the
                                           initialisation frame has none), as in VOT long-term results
         <sequence>_001_confidence_raw.value   the uncalibrated score, when the tracker reports one
-        <sequence>_001_status.txt         one word per frame (init, tracking, coasting, lost), when reported
+        <sequence>_001_status.value       one word per frame (init, tracking, low, coasting, lost, redetected),
+                                          when reported
+Only the box file ends in `_NNN.txt`: the GOT-10k toolkit reads every `<sequence>_[0-9]*.txt` as boxes.
 
 Boxes are written with the shortest text that reads back bit-identical, so a re-score reproduces
 metrics.json exactly. Every file is written to a temporary name and renamed, so an interrupted
@@ -70,7 +72,7 @@ def write_sequence_predictions(out: Path, tracker: str, run) -> Path:
     if run.raw_confidences is not None:
         write_text_atomic(folder / f"{stem}_confidence_raw.value", _values(run.raw_confidences))
     if run.statuses is not None:
-        write_text_atomic(folder / f"{stem}_status.txt", "".join(f"{s}\n" for s in run.statuses))
+        write_text_atomic(folder / f"{stem}_status.value", "".join(f"{s}\n" for s in run.statuses))
     return folder
 
 

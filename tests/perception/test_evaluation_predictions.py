@@ -109,6 +109,8 @@ def test_prediction_files_rescore_to_metrics_json(quick_dataset, tmp_path):
         assert confidence[0] == "" and len(confidence) == frames + 1   # empty init line, final newline
         assert all(0.0 <= float(v) <= 1.0 for v in confidence[1:-1])
         assert len((folder / f"{name}_time.txt").read_text().splitlines()) == frames
-        status = (folder / f"{name}_001_status.txt").read_text().splitlines()
+        # the GOT-10k toolkit reads every `<sequence>_[0-9]*.txt` of the folder as a box file
+        assert [p.name for p in folder.glob(f"{name}_[0-9]*.txt")] == [f"{name}_001.txt"]
+        status = (folder / f"{name}_001_status.value").read_text().splitlines()
         assert status[0] == "init" and len(status) == frames
     assert not list(out.rglob("*.tmp")), "temporary files must be renamed into place"

@@ -31,7 +31,7 @@ def run_eval(tmp_path, capsys, *extra, name="out"):
 
 def statuses(out, tracker):
     lines = []
-    for path in sorted((out / "results" / "GOT-10k" / tracker).rglob("*_status.txt")):
+    for path in sorted((out / "results" / "GOT-10k" / tracker).rglob("*_status.value")):
         lines += path.read_text().splitlines()[1:]
     return set(lines)
 
