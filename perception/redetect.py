@@ -108,6 +108,7 @@ def distal_end(smoothed: np.ndarray, point, direction: np.ndarray, scale: float,
         return float(position[0]), float(position[1])
     position = options[int(contrast.argmax())]
     last_on_line, missing = position.copy(), 0.0
+    seen = [float(contrast.max())]          # the line's contrast so far: it ends where it falls to half
     step = WALK_STEP * max(scale, 0.5)
     travelled = 0.0
     while travelled < max_length and missing <= WALK_GAP * scale:
@@ -118,8 +119,9 @@ def distal_end(smoothed: np.ndarray, point, direction: np.ndarray, scale: float,
         contrast = line_contrast(smoothed, options, direction, scale)
         best = int(contrast.argmax())
         travelled += step
-        if contrast[best] >= LINE_CONTRAST:
+        if contrast[best] >= max(LINE_CONTRAST, 0.5 * float(np.median(seen[-16:]))):
             position, last_on_line, missing = options[best], options[best].copy(), 0.0
+            seen.append(float(contrast[best]))
         else:
             position, missing = ahead, missing + step
     return float(last_on_line[0]), float(last_on_line[1])
@@ -240,7 +242,9 @@ def axis_line_end(smoothed: np.ndarray, axis: NeedleAxis, scale: float, mask: np
         for run in _runs(on, int(WALK_GAP * scale / WALK_STEP) + 1):
             strength = float(contrast[run].sum())
             if len(run) >= 3 and (best is None or strength > best[0]):
-                best = (strength, shifted[run[-1]])
+                # the end: the last point of the run still at half the run's typical contrast
+                strong = run[contrast[run] >= 0.5 * float(np.median(contrast[run]))]
+                best = (strength, shifted[strong[-1]])
     if best is None:
         return None
     return float(best[1][0]), float(best[1][1])

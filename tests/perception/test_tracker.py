@@ -250,3 +250,75 @@ def test_recentre_moves_the_search_but_keeps_the_box_size():
     assert (w, h) == (20, 20) and (x + w / 2, y + h / 2) == (155, 125)
 
 
+
+
+def _rigged_tracker(config, shape=(200, 300), image=None, history_step=2.0):
+    """A lite tracker on a flat image whose decoder always answers a corner box at confidence 0.01; its
+    trusted history moved `history_step` px right per frame."""
+    from needle.perception.model.config import preset as model_preset
+    tracker = Tracker(build_model(model_preset("lite")), config)
+    image = np.full(shape, 90, np.uint8) if image is None else image
+    tracker.init(image, (100, 80, 20, 20))
+    for step in range(1, 6):
+        tracker.queue.push((100 + history_step * step, 80, 20, 20))
+    tracker._box, tracker._corner = (110, 80, 20, 20), (110, 80)      # as if it had tracked those frames
+    tracker.model.decode = lambda maps: (torch.tensor([[0.0, 0.0, 16.0, 16.0]]), torch.tensor([0.01]))
+    return tracker, image
+
+
+def test_coasting_is_off_by_default_and_reports_the_model_output():
+    tracker, image = _rigged_tracker(TrackerConfig(redetect=False, lost_after_frames=3))
+    statuses = []
+    for _ in range(5):
+        observation = tracker.track(image)
+        statuses.append(observation.status)
+        assert observation.box != (112.0, 80.0, 20, 20)          # no hidden extrapolation
+    assert statuses == ["low", "low", "low", "lost", "lost"]
+
+
+def test_coasting_is_bounded_in_frames_and_then_lost():
+    tracker, image = _rigged_tracker(TrackerConfig(coast=True, redetect=False, lost_after_frames=4))
+    observations = [tracker.track(image) for _ in range(7)]
+    assert [o.status for o in observations] == ["coasting"] * 4 + ["lost"] * 3
+    assert [o.box[0] for o in observations[:4]] == [112.0, 114.0, 116.0, 118.0]   # 2 px a frame
+    assert all(o.box == observations[3].box for o in observations[4:])            # held once lost
+    assert all(o.confidence < 0.05 for o in observations)
+    # coasted boxes never fed the motion prompt: the newest entries are "no motion"
+    assert np.allclose(tracker.queue.descriptor()[-7:], 0.0)
+
+
+def test_coasting_never_leaves_the_fan():
+    image = np.zeros((200, 300), np.uint8)
+    rng = np.random.default_rng(0)
+    image[:, :130] = rng.integers(20, 200, (200, 130), dtype=np.uint8)        # the fan ends at x = 130
+    tracker, image = _rigged_tracker(TrackerConfig(coast=True, redetect=False, lost_after_frames=50),
+                                     image=image, history_step=4.0)
+    observations = [tracker.track(image) for _ in range(12)]
+    statuses = [o.status for o in observations]
+    assert statuses[0] == "coasting" and statuses[-1] == "lost"
+    assert all(o.tip[0] < 130 for o in observations)
+    assert statuses.index("lost") <= 2                                            # 120 -> 124 -> 128 -> out
+
+
+def test_a_confident_frame_ends_the_coast_and_feeds_the_prompt_again():
+    tracker, image = _rigged_tracker(TrackerConfig(coast=True, redetect=False))
+    tracker.track(image)
+    size = tracker.model_config.search_size
+    tracker.model.decode = lambda maps: (torch.tensor([[size / 2 - 8, size / 2 - 8, 16.0, 16.0]]), torch.tensor([0.9]))
+    observation = tracker.track(image)
+    assert observation.status == "tracking" and observation.confidence == pytest.approx(0.9)
+    assert tracker.queue.descriptor()[-1].any()                                   # real motion again
+
+
+def test_sparse_exports_are_refused_for_motion_models(tmp_path):
+    from needle.perception.datasets.got10k import SequenceWriter, load_sequence
+    from needle.perception.tracker import require_every_frame, uses_motion
+    for name, step in (("dense", 1), ("sparse", 10)):
+        with SequenceWriter(tmp_path / name, meta={"fps": 30}, frame_step=step, image_format="png") as writer:
+            for k in range(30):
+                writer.add((10 + k, 10, 8, 8), False, speckle(k))
+    require_every_frame([load_sequence(tmp_path / "dense")], "lite")
+    with pytest.raises(UserError, match=r"one frame in 10 .*--frame-step 1"):
+        require_every_frame([load_sequence(tmp_path / "sparse")], "lite")
+    assert uses_motion(preset("lite").model_copy()) and not uses_motion(preset("lite", variant="v4"))
+    assert Tracker(tiny_model()).uses_motion
