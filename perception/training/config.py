@@ -32,6 +32,10 @@ class TrainConfig(StrictModel):
     workers: int = Field(0, ge=0, description="DataLoader worker processes")
     threads: Optional[int] = Field(None, ge=1, description="torch threads per process")
     augment: AugmentConfig = AugmentConfig()
+    # After the last epoch, fit the confidence calibration of the best model on the validation split
+    # (perception/training/calibrate.py) and store it in model.pt; at most this many frames per sequence.
+    calibrate: bool = True
+    calibration_frames: Optional[int] = Field(300, ge=2, description="frames per validation sequence for calibration")
 
 
 PRESETS = {

@@ -187,7 +187,8 @@ def plot_curves(history: History, path: Path) -> None:
 def train(config: TrainConfig, data: Path, out: Path, seed: int = 0, resume: Path | None = None,
           show_progress: bool = True) -> dict:
     """Train; returns the final epoch's figures. Writes last.pt (resumable state), model.pt (the best
-    validated weights, a tracker checkpoint), history.json and curves.png into `out`."""
+    validated weights, a tracker checkpoint, with its confidence calibration fitted on the validation
+    split), history.json, curves.png and calibration.json into `out`."""
     info = setup_distributed()
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -276,6 +277,29 @@ def train(config: TrainConfig, data: Path, out: Path, seed: int = 0, resume: Pat
                 tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in figures.items()))
         if info.enabled:
             dist.barrier()
+    if info.is_main and config.calibrate and val_sequences and (out / "model.pt").is_file():
+        figures |= calibrate_run(out / "model.pt", val_sequences, config, data, seed, show_progress)
     if info.enabled:
         dist.destroy_process_group()
     return figures
+
+
+def calibrate_run(checkpoint: Path, val_sequences, config: TrainConfig, data: Path, seed: int,
+                  show_progress: bool) -> dict:
+    """Fit the best model's confidence calibration on the validation sequences and store it in its
+    checkpoint; calibration.json beside it holds the figures (on the data it was fitted on)."""
+    from needle.perception.checkpoint import load_model, write_calibration
+    from needle.perception.training.calibrate import calibration_figures, collect_samples, fit_calibration
+
+    model, _ = load_model(checkpoint)
+    samples = collect_samples(model, val_sequences, seed=seed, max_frames=config.calibration_frames)
+    calibration = fit_calibration(samples, "isotonic", f"{data} (val split)")
+    result = calibration_figures(samples, calibration)
+    calibration = calibration.model_copy(update={"fitted_on": {**calibration.fitted_on, "ece_raw": result["ece_raw"],
+                                                                "ece_calibrated": result["ece_calibrated"]}})
+    write_calibration(checkpoint, checkpoint, calibration)
+    (checkpoint.parent / "calibration.json").write_text(json.dumps(result, indent=2) + "\n")
+    if show_progress:
+        print(f"calibrated on {result['frames']['all']} validation frames: ECE raw {result['ece_raw']['all']:.4f}, "
+              f"calibrated {result['ece_calibrated']['all']:.4f} (on the data it was fitted on)")
+    return {"val_ece_raw": result["ece_raw"]["all"], "val_ece_calibrated": result["ece_calibrated"]["all"]}

@@ -147,3 +147,22 @@ def test_calibrate_command_fits_and_measures(tmp_path, capsys):
     report = json.loads((tmp_path / "report" / "calibration.json").read_text())
     assert report["calibration"] == "isotonic" and not report["fitted_here"]
     assert (tmp_path / "report" / "reliability.png").stat().st_size > 0
+
+
+def test_training_ends_by_calibrating_its_model_on_the_validation_split(tmp_path):
+    from needle.perception.datasets.got10k import load_dataset
+    from needle.perception.training.config import train_config
+    from needle.perception.training.trainer import calibrate_run
+
+    _tiny_dataset(tmp_path / "data")
+    run = tmp_path / "run"
+    checkpoint = save_checkpoint(run / "model.pt", tiny_model(), meta={"epoch": 3})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                      # a random model may be wrong on every frame
+        figures = calibrate_run(checkpoint, load_dataset(tmp_path / "data", "val"), train_config("lite"),
+                                tmp_path / "data", seed=0, show_progress=False)
+    assert set(figures) == {"val_ece_raw", "val_ece_calibrated"}
+    _, _, meta = read_checkpoint(checkpoint)
+    assert meta["epoch"] == 3 and meta["calibration"]["method"] == "isotonic"
+    assert meta["calibration"]["fitted_on"]["data"].endswith("(val split)")
+    assert json.loads((run / "calibration.json").read_text())["frames"]["all"] == 7 + 3   # streaming + probes
