@@ -130,8 +130,10 @@ def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int
     config = preset(name)
     torch.manual_seed(seed)
     model = build_model(config)
-    # threads=None: the bench sets torch's thread count itself around each pass
-    tracker = Tracker(model, TrackerConfig(device=str(device), threads=None))
+    # threads=None: the bench sets torch's thread count itself around each pass. redetect=False: the
+    # random weights are never confident, and this figure is normal tracking (a re-detection frame costs
+    # up to TrackerConfig.redetect_candidates more forward passes and runs only after low frames).
+    tracker = Tracker(model, TrackerConfig(device=str(device), threads=None, redetect=False))
     default_threads = TrackerConfig().threads or torch.get_num_threads()
     out: dict = {"parameters": sum(p.numel() for p in model.parameters()),
                  "search_px": config.search_size, "template_px": config.template_size,
