@@ -7,7 +7,10 @@ normal inputs (docs/fault_matrix.md has the whole table: fault -> detection -> r
   (noise, black, wrong size), or their timestamps step back (`clock_backwards`);
 - the encoder samples of one axis: their timestamps step back (`encoder_clock_backwards`: the
   drive's or the interface's clock), on either transport;
-- the tracker's output: no tip, NaN / inf, off-image, confidently wrong;
+- the tracker's output: no tip, NaN / inf, off-image, confidently wrong (a jump, `tracker_wrong`; a
+  point of the shaft behind the tip, `tracker_on_shaft`; one fixed image point, `tracker_fixed_point`;
+  while the tip is out of the beam, the point where the shaft crosses the imaging plane,
+  `tracker_shaft_crossing`: the false lock of out-of-plane imaging);
 - the mock drives and the bus (drives.transport = "canopen"): heartbeat loss, over-current EMCY,
   following error (a jammed mechanism), frozen or jumping encoder, TPDO loss or delay bursts, and
   an interface that stops sending (python-can raises CanError: bus-off);
@@ -30,7 +33,8 @@ from needle.drivers.types import Frame
 WORLD_KINDS = {"tip_invisible"}
 FRAME_KINDS = {"frames_stopped", "frames_frozen", "frames_corrupt", "frames_black", "frames_wrong_size",
                "clock_backwards"}
-TRACKER_KINDS = {"tracker_failure", "tracker_nan", "tracker_inf", "tracker_off_image", "tracker_wrong"}
+TRACKER_KINDS = {"tracker_failure", "tracker_nan", "tracker_inf", "tracker_off_image", "tracker_wrong",
+                 "tracker_on_shaft", "tracker_fixed_point", "tracker_shaft_crossing"}
 # injection kind -> MockFault the drive is given
 DRIVE_KINDS = {"heartbeat_loss": "heartbeat_stop", "emcy_overcurrent": "over_current",
                "following_error": "following_error", "frozen_encoder": "frozen_encoder",
@@ -49,6 +53,8 @@ CLOCK_STEP = 0.5            # s the scanner's clock steps back by (`clock_backwa
 DEFAULT_STALL = 0.1         # s a `step_overrun` with duration 0 stalls the control step
 WRONG_SIZE = (240, 320)     # px (rows, columns) of a `frames_wrong_size` frame (another scanner preset)
 BURST_PDO_WAIT = 0.1        # wall s the sim-clock master waits for TPDOs during a loss/delay burst
+SHAFT_BEHIND = 0.01         # m along the shaft behind the tip a `tracker_on_shaft` detection sits
+WRONG_CONFIDENCE = 0.95     # the confidence a confidently wrong tracker reports
 
 
 class InjectionPlan:
@@ -64,6 +70,7 @@ class InjectionPlan:
         self._rng = np.random.default_rng(12345)
         self._bursts: list[float] = []          # end times of CAN bursts in progress
         self._normal_pdo_wait: float | None = None
+        self._fixed_box = None                  # tracker_fixed_point: the box it is stuck on
 
     def _active(self, kinds, t: float):
         return [i for i in self.injections if i.kind in kinds and i.t <= t < i.t + max(i.duration, 1e-9)]
@@ -76,6 +83,14 @@ class InjectionPlan:
                 self._fired.add(index)
                 due.append(injection)
         return due
+
+    def check_times(self, duration: float) -> None:
+        """An injection that starts at or after the run's end would never fire: say so before the run."""
+        for index, injection in enumerate(self.injections):
+            if injection.t >= duration:
+                from needle.errors import ConfigError
+                raise ConfigError(f"injections[{index}] ({injection.kind}) starts at t = {injection.t:g} s, at or "
+                                  f"after the run's end (clock.duration {duration:g} s): it would never fire")
 
     def check_transport(self, transport: str) -> None:
         """Drive and bus faults need mock drives on a real bus: say so before the run starts."""
@@ -181,8 +196,49 @@ class InjectionPlan:
         if "tracker_off_image" in active:
             return replace(observation, box=(-500.0, -500.0, w, h), confidence=0.9)
         if "tracker_wrong" in active:
-            return replace(observation, box=(x + 80.0, y + 40.0, w, h), confidence=0.95)
+            return replace(observation, box=(x + 80.0, y + 40.0, w, h), confidence=WRONG_CONFIDENCE)
+        if "tracker_on_shaft" in active:
+            u, v = _shaft_pixel(run, frame)
+            return replace(observation, box=(u - w / 2.0, v - h / 2.0, w, h), confidence=WRONG_CONFIDENCE)
+        if "tracker_shaft_crossing" in active:
+            crossing = _crossing_pixel(run, frame)
+            if crossing is not None:
+                u, v = crossing
+                return replace(observation, box=(u - w / 2.0, v - h / 2.0, w, h), confidence=WRONG_CONFIDENCE)
+            return observation
+        if "tracker_fixed_point" in active:
+            if self._fixed_box is None:
+                self._fixed_box = observation.box
+            return replace(observation, box=self._fixed_box, confidence=WRONG_CONFIDENCE)
         return replace(observation, confidence=0.0)   # tracker_failure: no tip found
+
+
+def _shaft_pixel(run, frame) -> tuple[float, float]:
+    """Where a point of the true shaft SHAFT_BEHIND behind the tip shows in this frame's image."""
+    shaft = run.world.shaft_points()
+    steps = np.linalg.norm(np.diff(shaft, axis=0), axis=1)
+    behind = np.concatenate([[0.0], np.cumsum(steps[::-1])])[::-1]     # arc length from each point to the tip
+    point = shaft[int(np.argmin(np.abs(behind - SHAFT_BEHIND)))]
+    pose = run.world.probe_pose() if frame.probe_pose is None else frame.probe_pose
+    return run.world.geometry.probe_to_pixel(pose.world_to_probe(point))
+
+
+def _crossing_pixel(run, frame) -> tuple[float, float] | None:
+    """While the true tip is outside the beam: where the true shaft crosses this frame's imaging plane
+    (None if the tip is in the beam or the shaft does not cross the plane)."""
+    world = run.world
+    pose = world.probe_pose() if frame.probe_pose is None else frame.probe_pose
+    shaft = world.shaft_points()
+    elevation = shaft[:, 1] - pose.y
+    if abs(elevation[-1]) <= world.config.beam_half_width:
+        return None
+    sides = np.flatnonzero(np.sign(elevation[:-1]) != np.sign(elevation[1:]))
+    if sides.size == 0:
+        return None
+    i = int(sides[-1])
+    w = elevation[i] / (elevation[i] - elevation[i + 1])
+    point = shaft[i] + w * (shaft[i + 1] - shaft[i])
+    return world.geometry.probe_to_pixel(pose.world_to_probe(point))
 
 
 class _FailingSolver:

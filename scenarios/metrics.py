@@ -139,9 +139,13 @@ def run_metrics(recorder, end_reason: str) -> dict:
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
     losses = tracking_losses(t, absent, status)
     window = active & finite
+    reached = end_reason in REACHED
     return {
         "scenario": scenario.name,
         "end_reason": end_reason,
+        "target_reached": reached,
+        "outcome": outcome_line(end_reason, faults, modes[-1], scenario.clock.duration,
+                                targeting(truth[-1], target, direction)["along_path_mm"]),
         "duration_s": float(t[-1]),
         "frames": int(len(t)),
         "final_mode": modes[-1],
@@ -173,6 +177,22 @@ def run_metrics(recorder, end_reason: str) -> dict:
                    for f in faults],
         "event_counts": _counts(e.code for e in recorder.events),
     }
+
+
+REACHED = ("target reached", "retracted")
+
+
+def outcome_line(end_reason: str, faults, final_mode: str, duration: float, along_path_mm: float) -> str:
+    """One line: the target reached, or why not."""
+    if end_reason in REACHED:
+        return end_reason
+    if faults:
+        first = faults[0]
+        return f"target not reached: {first.code} at {first.t:.2f} s: {first.message}"
+    if end_reason == "duration":
+        return (f"target not reached: the run's duration ({duration:g} s) ran out in {final_mode}, the tip "
+                f"{-along_path_mm:.1f} mm short of the target along the path")
+    return f"target not reached: {end_reason}"
 
 
 def _counts(codes) -> dict:

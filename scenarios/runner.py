@@ -25,9 +25,11 @@ from typing import Callable, Optional
 import numpy as np
 
 from needle.config import validate
+from needle.errors import ConfigError
 from needle.control.config import ControlConfig
 from needle.control.controller import ControlLoop
 from needle.control.model import ImagingModel
+from needle.control.reachability import check_reachable
 from needle.control.supervisor import Mode, Trigger
 from needle.control.types import TrackingStatus
 from needle.drivers.can.clock import SimClock, WallClock
@@ -49,6 +51,44 @@ ENCODER_TIMEOUT_CYCLES = 3   # drive cycles an encoder sample may age before the
 STEP_OVERRUN_PERIODS = 2.0   # real time: a control step (estimate + MPC + checks) longer than this many frame periods faults
 
 
+# Control keys the runner fills from the bench and [insertion] while control_defaults = true, and
+# where each comes from: a scenario that sets one of them under [control] is refused (it would be
+# overwritten without a word).
+RUNNER_FILLS = {
+    ("needle", "entry_point"): "the bench's needle registration plus insertion.calibration_error",
+    ("needle", "direction"): "the bench's needle direction (world.case, world.insertion_angle_deg)",
+    ("needle", "axial_lag_time"): "world.lag_time",
+    ("probe", "slice_thickness"): "world.beam_half_width",
+    ("supervisor", "target"): "insertion.target_depth and insertion.target_offset",
+    ("supervisor", "insertion_speed"): "insertion.speed",
+    ("supervisor", "probe_contact_z"): "world.probe_start",
+    ("supervisor", "hold_time"): "insertion.hold and insertion.retract",
+    ("mpc", "dt"): "the frame period (world.image.fps or source.fps)",
+    ("trajectory", "cycle"): "the drive cycle (clock.cycles_per_frame)",
+}
+
+
+def _refuse_overwritten(scenario: Scenario) -> None:
+    control = scenario.control
+    for (section, key), origin in RUNNER_FILLS.items():
+        if section in control.model_fields_set and key in getattr(control, section).model_fields_set:
+            raise ConfigError(f"scenario {scenario.name}: control.{section}.{key} is filled by the runner from "
+                              f"{origin} while control_defaults = true; set it there, or set control_defaults = false")
+
+
+def _check_speed(scenario: Scenario) -> None:
+    """insertion.speed against what the control layer accepts, named by both keys."""
+    speed, sup = scenario.insertion.speed, scenario.control.supervisor
+    lo, hi = sup.insertion_speed_range
+    if not lo <= speed <= hi:
+        raise ConfigError(f"scenario {scenario.name}: insertion.speed {speed * 1e3:g} mm/s is outside "
+                          f"control.supervisor.insertion_speed_range [{lo * 1e3:g}, {hi * 1e3:g}] mm/s")
+    vmax = scenario.control.limits.needle.max_velocity
+    if speed > vmax:
+        raise ConfigError(f"scenario {scenario.name}: insertion.speed {speed * 1e3:g} mm/s exceeds "
+                          f"control.limits.needle.max_velocity {vmax * 1e3:g} mm/s")
+
+
 def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
     """The control settings of a scenario: the bench's calibration (needle entry and direction,
     imaging slice), the target point, insertion speed and cycle times, unless the file sets
@@ -56,6 +96,8 @@ def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
     config = scenario.control
     if not scenario.control_defaults:
         return config
+    _refuse_overwritten(scenario)
+    _check_speed(scenario)
     data = config.model_dump(mode="python")
     target = world.entry + scenario.insertion.target_depth * world.direction + np.asarray(scenario.insertion.target_offset)
     calibrated_entry = world.entry + np.asarray(scenario.insertion.calibration_error)
@@ -73,9 +115,43 @@ def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
     # an encoder sample is stale after a few drive cycles, not after a fixed time: at a slow drive rate
     # the latest sample is a whole cycle old by design (at least the configured limit)
     data["safety"]["encoder_timeout"] = max(config.safety.encoder_timeout, ENCODER_TIMEOUT_CYCLES * scenario.drive_cycle)
-    if scenario.world.case == "in_plane_static":
+    if scenario.world.case == "in_plane_static" and "lateral" not in config.mpc.weights.model_fields_set:
         data["mpc"]["weights"]["lateral"] = 0.0      # the paper's static case: the probe stays put laterally
     return validate(ControlConfig, data, source=f"scenario {scenario.name} [control]")
+
+
+@dataclass(frozen=True)
+class CheckedScenario:
+    """What a scenario resolves to before anything runs: its world and control settings."""
+
+    scenario: Scenario
+    world_config: object
+    control_config: ControlConfig
+
+    def summary(self) -> str:
+        from needle.control.reachability import Workspace
+        workspace = Workspace(self.control_config)
+        return (f"{self.scenario.name}: OK: the target needs {workspace.target_depth() * 1e3:.1f} mm of insertion "
+                f"(depth limit {workspace.depth_limit() * 1e3:.1f} mm), its path stays in the probe's workspace, "
+                f"insertion {self.scenario.insertion.speed * 1e3:g} mm/s, {len(self.scenario.injections)} injection(s) "
+                f"inside the run's {self.scenario.clock.duration:g} s")
+
+
+def check_scenario(scenario: Scenario) -> CheckedScenario:
+    """Everything that can be known before a run, checked without running (and without touching any
+    folder): injections (kinds, transport, inside the run), the control settings the runner derives,
+    and whether the target can be reached and followed. Each problem is one ConfigError line."""
+    plan = InjectionPlan(scenario.injections)
+    plan.check_transport(scenario.drives.transport)
+    plan.check_times(scenario.clock.duration)
+    world_config = plan.apply_to_world(scenario.world)
+    world = World(world_config, seed=scenario.seed)
+    config = control_config_for(scenario, world)
+    target_key = ("insertion.target_depth / insertion.target_offset" if scenario.control_defaults
+                  else "control.supervisor.target")
+    check_reachable(config, world.geometry, scenario.world.initial_depth, f"scenario {scenario.name}", target_key,
+                    prefix="control.")
+    return CheckedScenario(scenario, world_config, config)
 
 
 @dataclass
@@ -96,11 +172,10 @@ class ClosedLoopRun:
         self.progress = progress
         self.realtime = scenario.clock.mode == "realtime"
         self.clock = WallClock(origin=time.monotonic()) if self.realtime else SimClock()
+        checked = check_scenario(scenario)
         self.injections = InjectionPlan(scenario.injections)
-        self.injections.check_transport(scenario.drives.transport)
-        world_config = self.injections.apply_to_world(scenario.world)
-        self.world = World(world_config, seed=scenario.seed)
-        self.control_config = control_config_for(scenario, self.world)
+        self.world = World(checked.world_config, seed=scenario.seed)
+        self.control_config = checked.control_config
         self.geometry = self.world.geometry
         self.imaging = ImagingModel.from_config(self.control_config.probe, self.geometry)
         self.recorder = RunRecorder(self.out, scenario, self.control_config, self.world)
@@ -228,7 +303,8 @@ class ClosedLoopRun:
                         stopped_at = t
                         self.stages.quick_stop(f"supervisor in {step.mode.value}")
                     if t - stopped_at >= SETTLE_AFTER_STOP:
-                        end_reason = f"stopped ({step.mode.value})"
+                        cause = next((e for e in self.recorder.events if isinstance(e, Fault)), None)
+                        end_reason = f"stopped ({step.mode.value})" + (f": {cause.code}" if cause is not None else "")
                         break
                 if step.mode is Mode.TARGET_REACHED and reached_at is None:
                     reached_at = t

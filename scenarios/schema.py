@@ -14,7 +14,7 @@ from typing import Literal, Optional
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from needle.config import StrictModel, load_toml, loads_toml
-from needle.control.config import ControlConfig
+from needle.control.config import INSERTION_SPEED_MAX, INSERTION_SPEED_MIN, ControlConfig
 from needle.control.simulated_tracker import SimulatedTrackerConfig
 from needle.drivers.can.config import AxisDriveSection, default_node_id
 from needle.drivers.sim.world import WorldConfig
@@ -27,7 +27,9 @@ DEFAULT_SCENARIO = SCENARIO_DIR / "default.toml"
 
 
 class InsertionConfig(StrictModel):
-    speed: float = Field(1e-3, ge=0.4e-3, le=5e-3, description="insertion speed, m/s (0.4 to 5 mm/s)")
+    speed: float = Field(1e-3, ge=INSERTION_SPEED_MIN, le=INSERTION_SPEED_MAX,
+                         description=f"insertion speed, m/s ({INSERTION_SPEED_MIN * 1e3:g} to "
+                                     f"{INSERTION_SPEED_MAX * 1e3:g} mm/s, the control layer's range)")
     target_depth: float = Field(0.05, gt=0, le=0.3,
                                 description="target point = entry + target_depth * direction (nominal path), m")
     target_offset: tuple[float, float, float] = Field((0.0, 0.0, 0.0),
@@ -102,7 +104,8 @@ InjectionKind = Literal["tip_invisible", "tracker_failure", "tracker_nan", "trac
                         "heartbeat_loss", "emcy_overcurrent", "following_error", "frozen_encoder",
                         "can_frame_loss", "mpc_failure", "step_overrun", "clock_backwards", "operator_stop",
                         "can_frame_delay", "can_bus_off", "encoder_jump", "frames_black", "frames_wrong_size",
-                        "tracker_inf", "log_storage_full", "log_unwritable", "encoder_clock_backwards"]
+                        "tracker_inf", "log_storage_full", "log_unwritable", "encoder_clock_backwards",
+                        "tracker_on_shaft", "tracker_fixed_point", "tracker_shaft_crossing"]
 
 
 class Injection(StrictModel):
@@ -157,6 +160,16 @@ class Scenario(StrictModel):
                 raise ValueError("drives.mock_process = true runs the mock drives on the wall clock: set "
                                  "clock.mode = 'realtime' (or mock_process = false for the deterministic sim clock)")
         return self
+
+    @field_validator("injections")
+    @classmethod
+    def _injections_inside_the_run(cls, injections, info):
+        clock = info.data.get("clock")
+        for index, injection in enumerate(injections):
+            if clock is not None and injection.t >= clock.duration:
+                raise ValueError(f"injection {index} ({injection.kind}) starts at t = {injection.t:g} s, at or after "
+                                 f"the run's end (clock.duration {clock.duration:g} s): it would never fire")
+        return injections
 
     @property
     def frame_period(self) -> float:

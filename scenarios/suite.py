@@ -152,12 +152,38 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def checked(name: str) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
+    """The suite's runs, each validated and checked as `needle run --check` does (nothing runs, no
+    folder is made); the first problem is a ConfigError that names the run."""
+    from needle.scenarios.runner import check_scenario
+
+    path = find_suite(name)
+    suite, scenarios = expand(path)
+    for run_name, scenario in scenarios:
+        try:
+            check_scenario(scenario)
+        except ConfigError as error:
+            raise ConfigError(f"{path} run '{run_name}': {error}") from None
+    return suite, scenarios
+
+
+def check_suite(name: str, json_output: bool = False) -> int:
+    from needle.commands.common import emit_json
+
+    suite, scenarios = checked(name)
+    if json_output:
+        emit_json({"suite": suite.name, "ok": True, "runs": [run_name for run_name, _ in scenarios]})
+    else:
+        print(f"suite {suite.name}: OK: {len(scenarios)} run(s) validated, every target reachable and followable, "
+              f"every injection inside its run")
+    return 0
+
+
 def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output: bool = False) -> int:
     from needle.commands.common import emit_json, prepare_out
     from needle.scenarios.runner import run_scenario
 
-    path = find_suite(name)
-    suite, scenarios = expand(path)
+    suite, scenarios = checked(name)
     out = prepare_out(out, default=Path("runs") / f"suite-{suite.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     rows = []
     for index, (run_name, scenario) in enumerate(scenarios, start=1):
@@ -174,4 +200,9 @@ def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output:
     else:
         print(text)
         print(f"\nwrote {out / 'comparison.md'} and {out / 'suite.json'}")
+    missed = [row["scenario"] + "__" + row["estimator"] for row in rows if row["end_reason"] not in ("target reached", "retracted")]
+    if missed:
+        sys.stderr.write(f"suite {suite.name}: {len(missed)} of {len(rows)} run(s) did not reach the target: "
+                         f"{', '.join(missed)} (see each run's metrics.json 'outcome')\n")
+        return 1
     return 0

@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--igtl-port", type=int, default=None, metavar="N",
                         help="stream the tip, tracking status and controller mode over OpenIGTLink on 127.0.0.1:N "
                              "during the run (3D Slicer: OpenIGTLinkIF client to that port)")
+    parser.add_argument("--check", action="store_true",
+                        help="validate the scenario (or every run of --suite) without running: settings, injections, "
+                             "whether the target can be reached and followed; exit 0 if all is well")
     add_json(parser)
 
 
@@ -48,6 +51,12 @@ def apply_overrides(scenario, args):
         updates["seed"] = args.seed
     if args.duration is not None:
         updates["clock"] = scenario.clock.model_copy(update={"duration": args.duration})
+        dropped = [i for i in scenario.injections if i.t >= args.duration]
+        if dropped:
+            # a cut run keeps only the injections that start inside it, and says which it leaves out
+            updates["injections"] = tuple(i for i in scenario.injections if i.t < args.duration)
+            sys.stderr.write(f"note: --duration {args.duration:g} leaves out injection(s) starting later: "
+                             + ", ".join(f"{i.kind} at {i.t:g} s" for i in dropped) + "\n")
     if getattr(args, "igtl_port", None) is not None:
         from needle.config import validate
         from needle.drivers.igtl.server import IgtlServerConfig
@@ -63,11 +72,19 @@ def main(args: argparse.Namespace) -> int:
     from needle.scenarios.schema import load_scenario
 
     if args.suite:
-        from needle.scenarios.suite import run_suite
+        from needle.scenarios.suite import check_suite, run_suite
+        if args.check:
+            return check_suite(args.suite, json_output=args.json)
         return run_suite(args.suite, args.out, args.checkpoint, json_output=args.json)
     scenario = apply_overrides(load_scenario(args.scenario), args)
+    from needle.scenarios.runner import check_scenario, run_scenario
+
+    checked = check_scenario(scenario)          # before any folder is made
+    if args.check:
+        line = checked.summary()
+        emit_json({"scenario": scenario.name, "ok": True, "summary": line}) if args.json else print(line)
+        return 0
     out = prepare_out(args.out, default=Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    from needle.scenarios.runner import run_scenario
 
     result = run_scenario(scenario, out, args.checkpoint, progress=_progress_line(args.json))
     if not args.json:
@@ -81,4 +98,7 @@ def main(args: argparse.Namespace) -> int:
               f"{tgt.get('along_path_mm', float('nan')):+.2f} mm, total {tgt.get('total_mm', float('nan')):.2f} mm, "
               f"tip in beam {100 * (m.get('tip_in_beam_fraction') or 0):.1f} %, "
               f"limit violations {m.get('limit_violations')}; run folder {out}")
+    if not m.get("target_reached"):
+        sys.stderr.write(f"{scenario.name}: {m.get('outcome', 'target not reached')}\n")
+        return 1
     return 0
