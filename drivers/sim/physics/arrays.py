@@ -36,6 +36,7 @@ class ScannerParams(StrictModel):
     pitch: Optional[float] = Field(None, gt=0.05e-3, le=2e-3, description="element pitch, m")
     kerf_fraction: float = Field(0.1, ge=0, lt=1, description="gap between elements / pitch")
     receive_f_number: float = Field(1.5, gt=0.3, le=10, description="dynamic receive aperture: range / width")
+    receive_apodisation: Literal["hann", "rect"] = Field("hann", description="weighting over the receive aperture")
     channels: int = Field(128, ge=8, le=512, description="most elements summed for one pixel")
     acceptance_deg: float = Field(40.0, gt=5, le=89,
                                   description="element directivity cut: echoes arriving further off an "

@@ -3,7 +3,7 @@
 A pixel at range r on the beam with foot a is focused for every element e: the echo it would have
 made arrives at tau = t_tx(pixel) + |pixel - e| / c; the channel's IQ is read there (linear
 interpolation of the baseband, which is smooth), turned back to the analytic RF phase by
-exp(j 2 pi f_demod (tau - t0)), weighted by a Hann apodisation over the receive aperture
+exp(j 2 pi f_demod (tau - t0)), weighted by a Hann (or uniform) apodisation over the receive aperture
 |a_e - a| < half_aperture(r) (dynamic F-number, channel count, acceptance angle) and summed.
 Transmits are summed coherently (compounding). The envelope is the magnitude of the sum.
 """
@@ -21,7 +21,10 @@ from needle.drivers.sim.physics.rf import ChannelData
 
 _LUT_SIZE = 4096
 _PHASE_LUT = np.exp(2j * np.pi * np.arange(_LUT_SIZE) / _LUT_SIZE).astype(np.complex64)
-_APOD_LUT = (0.5 + 0.5 * np.cos(np.pi * np.arange(_LUT_SIZE + 1) / _LUT_SIZE)).astype(np.float32)
+_APODISATION = {"hann": (0.5 + 0.5 * np.cos(np.pi * np.arange(_LUT_SIZE + 1) / _LUT_SIZE)).astype(np.float32),
+                 "rect": np.ones(_LUT_SIZE + 1, np.float32)}
+# -6 dB main-lobe width of the aperture's far field, in lambda z / D (D = full aperture width)
+MAIN_LOBE_WIDTH = {"hann": 2.00, "rect": 1.207}
 
 
 @dataclass(frozen=True)
@@ -59,11 +62,13 @@ class BeamGrid:
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _das(ox, oz, dx, dz, ranges, half_ap, tx_delay, ex, ez, ea, feet, iq_re, iq_im, t0, fs, f_demod, inv_c,
+def _das(ox, oz, dx, dz, ranges, half_ap, inv_half, tx_delay, ex, ez, ea, feet, iq_re, iq_im, t0, fs, f_demod, inv_c,
          phase_re, phase_im, apod, out_re, out_im):  # pragma: no cover - numba
     n_lines, n_r = tx_delay.shape
     n_el, n_s = iq_re.shape
-    lut = phase_re.shape[0]
+    mask = phase_re.shape[0] - 1          # the phase table's size is a power of two
+    scale = phase_re.shape[0] * f_demod
+    apod_scale = apod.shape[0] - 1
     max_half = half_ap.max()
     for l in numba.prange(n_lines):
         for e in range(n_el):
@@ -71,11 +76,9 @@ def _das(ox, oz, dx, dz, ranges, half_ap, tx_delay, ex, ez, ea, feet, iq_re, iq_
             if off >= max_half:
                 continue
             x0, z0 = ex[e], ez[e]
-            for k in range(n_r):
-                h = half_ap[k]
-                if off >= h:
-                    continue
-                w = apod[int(off / h * (apod.shape[0] - 1))]
+            # the half-aperture grows with range: start where it first takes this element in
+            for k in range(np.searchsorted(half_ap, off, side="right"), n_r):
+                w = apod[int(off * inv_half[k] * apod_scale)]
                 px = ox[l] + ranges[k] * dx[l] - x0
                 pz = oz[l] + ranges[k] * dz[l] - z0
                 tau = tx_delay[l, k] + math.sqrt(px * px + pz * pz) * inv_c - t0
@@ -84,10 +87,9 @@ def _das(ox, oz, dx, dz, ranges, half_ap, tx_delay, ex, ez, ea, feet, iq_re, iq_
                 if i < 0 or i + 1 >= n_s:
                     continue
                 f = s - i
-                re = iq_re[e, i] * (1.0 - f) + iq_re[e, i + 1] * f
-                im = iq_im[e, i] * (1.0 - f) + iq_im[e, i + 1] * f
-                ph = tau * f_demod
-                j = int((ph - math.floor(ph)) * lut) % lut
+                re = iq_re[e, i] + (iq_re[e, i + 1] - iq_re[e, i]) * f
+                im = iq_im[e, i] + (iq_im[e, i + 1] - iq_im[e, i]) * f
+                j = int(tau * scale) & mask
                 cr, ci = phase_re[j], phase_im[j]
                 out_re[l, k] += w * (re * cr - im * ci)
                 out_im[l, k] += w * (re * ci + im * cr)
@@ -101,7 +103,9 @@ class Beamformer:
         self._ex, self._ez = np.ascontiguousarray(ex, np.float64), np.ascontiguousarray(ez, np.float64)
         self._ea = np.ascontiguousarray(array.element_coordinate, np.float64)
         self._ranges = np.ascontiguousarray(grid.ranges, np.float64)
-        self._half = np.ascontiguousarray(grid.half_aperture, np.float64)
+        # non-decreasing with range (the DAS kernel relies on it)
+        self._half = np.ascontiguousarray(np.maximum.accumulate(grid.half_aperture), np.float64)
+        self._inv_half = 1.0 / self._half
         self._tx = {t: grid.transmit_delays(t) for t in array.transmits}
 
     def accumulate(self, data: ChannelData, transmit: Transmit, out: np.ndarray | None = None) -> np.ndarray:
@@ -111,9 +115,10 @@ class Beamformer:
         ox, oz, dx, dz = self.grid.line_geometry
         iq_re = np.ascontiguousarray(data.iq.real, np.float32)
         iq_im = np.ascontiguousarray(data.iq.imag, np.float32)
-        _das(ox, oz, dx, dz, self._ranges, self._half, self._tx[transmit], self._ex, self._ez, self._ea,
+        _das(ox, oz, dx, dz, self._ranges, self._half, self._inv_half, self._tx[transmit], self._ex, self._ez, self._ea,
              np.ascontiguousarray(self.grid.feet, np.float64), iq_re, iq_im, data.t0, data.fs, data.f_demod,
-             1.0 / self.grid.array.c, _PHASE_LUT.real.copy(), _PHASE_LUT.imag.copy(), _APOD_LUT, out[0], out[1])
+             1.0 / self.grid.array.c, _PHASE_LUT.real.copy(), _PHASE_LUT.imag.copy(),
+             _APODISATION[self.grid.array.params.receive_apodisation], out[0], out[1])
         return out
 
     @staticmethod

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle.drivers.sim.physics.beamform import Beamformer, BeamGrid
+from needle.drivers.sim.physics.beamform import MAIN_LOBE_WIDTH, Beamformer, BeamGrid
 from needle.drivers.sim.physics.rf import RFSynthesizer
 
 
@@ -100,10 +100,11 @@ def measure_noise_response(synth: RFSynthesizer, former: Beamformer, rng: np.ran
 
 def analytic_widths(array, ranges) -> tuple[float, np.ndarray]:
     """(axial, lateral at each range) -6 dB widths of a point, m, from first principles: the pulse
-    envelope's FWHM times c/2, and the Hann-apodised receive aperture's main lobe, 2.00 lambda z / D
-    with D = 2 x half-aperture (unfocused transmit: the receive alone focuses laterally)."""
+    envelope's FWHM times c/2, and the receive aperture's main lobe, 2.00 (Hann) or 1.21 (uniform)
+    lambda z / D with D = 2 x half-aperture (unfocused transmit: the receive alone focuses laterally)."""
     r = np.asarray(ranges, float)
-    return array.pulse.axial_fwhm(array.c), array.wavelength * r / array.half_aperture(r)
+    lobe = MAIN_LOBE_WIDTH[array.params.receive_apodisation]
+    return array.pulse.axial_fwhm(array.c), lobe * array.wavelength * r / (2.0 * array.half_aperture(r))
 
 
 @dataclass(frozen=True)

@@ -37,32 +37,38 @@ class ChannelData:
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _deposit(px, pz, amp, tau_tx, foot, reach, ex, ez, enx, enz, ea, cos_acc, inv_c, fs, out):  # pragma: no cover
+def _deposit(px, pz, amp, tau_tx, first, last, ex, ez, enx, enz, cos_acc, inv_c, fs, blocks, out):  # pragma: no cover
+    """Points (sorted by range) x their element ranges [first, last]; element blocks run in parallel
+    (each writes only its own traces), and consecutive points write to nearby samples of the same
+    traces, which keeps the writes in cache."""
     n_el, n_s = out.shape
     cos2 = cos_acc * cos_acc
-    for e in numba.prange(n_el):
-        trace = out[e]
-        x0, z0, nx, nz, a0 = ex[e], ez[e], enx[e], enz[e], ea[e]
+    per_block = (n_el + blocks - 1) // blocks
+    for b in numba.prange(blocks):
+        e_begin = b * per_block
+        e_end = min(n_el, e_begin + per_block)
         for i in range(px.shape[0]):
-            if abs(foot[i] - a0) > reach[i]:
-                continue                      # no pixel near this point sums this element
-            dx = px[i] - x0
-            dz = pz[i] - z0
-            along = dx * nx + dz * nz
-            if along <= 0.0:
-                continue
-            d2 = dx * dx + dz * dz
-            if along * along < cos2 * d2:
-                continue                      # beyond the element's acceptance angle
-            d = math.sqrt(d2)
-            s = (tau_tx[i] + d * inv_c) * fs
-            k = int(s)
-            if k < 0 or k + 1 >= n_s:
-                continue
-            f = s - k
-            w = amp[i] * along / d            # obliquity: cos of the arrival angle
-            trace[k] += w * (1.0 - f)
-            trace[k + 1] += w * f
+            lo = max(first[i], e_begin)
+            hi = min(last[i] + 1, e_end)
+            x, z, a, t = px[i], pz[i], amp[i], tau_tx[i]
+            for e in range(lo, hi):
+                dx = x - ex[e]
+                dz = z - ez[e]
+                along = dx * enx[e] + dz * enz[e]
+                if along <= 0.0:
+                    continue
+                d2 = dx * dx + dz * dz
+                if along * along < cos2 * d2:
+                    continue                  # beyond the element's acceptance angle
+                d = math.sqrt(d2)
+                s = (t + d * inv_c) * fs
+                k = int(s)
+                if k < 0 or k + 1 >= n_s:
+                    continue
+                f = s - k
+                w = a * along / d             # obliquity: cos of the arrival angle
+                out[e, k] += w * (1.0 - f)
+                out[e, k + 1] += w * f
 
 
 class RFSynthesizer:
@@ -100,13 +106,17 @@ class RFSynthesizer:
         reach pixels further away, below the far sidelobes."""
         out = np.zeros((self.array.element_count, self.fine_length), np.float32)
         if len(x):
-            foot, rng = self.array.foot_and_range(x, z)
-            reach = self.array.half_aperture(rng) + APERTURE_MARGIN
+            array = self.array
+            foot, rng = array.foot_and_range(x, z)
+            reach = array.half_aperture(rng) + APERTURE_MARGIN
             order = np.argsort(rng)           # nearby delays in turn: the trace writes stay in cache
-            f32 = [np.ascontiguousarray(np.asarray(v)[order], np.float32) for v in (x, z, amplitude, tau_tx, foot, reach)]
-            ex, ez, nx, nz, ea = self._elements
-            _deposit(*f32, ex, ez, nx, nz, ea, np.float32(self.array.cos_acceptance), np.float32(1.0 / self.array.c),
-                     np.float32(self.fs_fine), out)
+            index = (np.stack([foot - reach, foot + reach]) + array.half_span) / array.pitch - 0.5
+            first = np.clip(np.ceil(index[0]), 0, array.element_count).astype(np.int32)[order]
+            last = np.clip(np.floor(index[1]), -1, array.element_count - 1).astype(np.int32)[order]
+            f32 = [np.ascontiguousarray(np.asarray(v)[order], np.float32) for v in (x, z, amplitude, tau_tx)]
+            ex, ez, nx, nz, _ = self._elements
+            _deposit(*f32, first, last, ex, ez, nx, nz, np.float32(array.cos_acceptance), np.float32(1.0 / array.c),
+                     np.float32(self.fs_fine), max(1, numba.get_num_threads()), out)
         return out
 
     def to_baseband(self, impulses: np.ndarray, noise_sigma: float = 0.0,
