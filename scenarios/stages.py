@@ -5,16 +5,19 @@ Both give the runner the same four calls per drive cycle: `command` each StageCo
 (canopen LocalNodes on the python-can bus) command the axes from the RPDOs and answer with TPDOs, so
 the controller sees real CANopen traffic. The mock drives share this process (the world steps the
 physical axes), or, with `mock_process`, run in their own process like separate hardware (they step
-the axes; the world reads them back, see drivers/mock/process.py).
+the axes; the world reads them back, see drivers/mock/process.py). Axes not in `drives.mocks` are
+drives the project did not write (real hardware, or tests/drivers/peers/cia402_e35.py): each is
+described by its `[drives.axes.<axis>]` table and the world follows its encoder.
 """
 from __future__ import annotations
 
 from typing import Callable, Optional
 
-from needle.drivers.can import BusConfig, StageBus, StageBusConfig
+from needle.drivers.can import BusConfig, DriveError, StageBus, StageBusConfig
 from needle.drivers.can.config import AxisDriveSection
 from needle.drivers.mock import MockRig
 from needle.drivers.mock.process import MockRigProcess
+from needle.drivers.sim.axis import AxisState, StageAxis
 from needle.drivers.types import AXES, AxisStatus, EncoderSample
 from needle.events import Event, Fault, Severity
 
@@ -90,6 +93,30 @@ def stage_bus_config(drives, cycle: float, limits, simulated: bool = True) -> St
                           cycle_period=cycle, pdo_wait=2.0 if simulated else 0.25)
 
 
+class EncoderFollowedAxis(StageAxis):
+    """A world axis that a drive the project did not write moves: the simulated world places the
+    needle and the probe where that drive's encoder says (each cycle's EncoderSample), so a dry run
+    with third-party drives images what they do. Same reads as StageAxis; commands go over CANopen."""
+
+    def __init__(self, axis: StageAxis):
+        super().__init__(axis.name, axis.limits, axis.gains,
+                         AxisState(position=axis.position, setpoint=axis.position), enabled=False)
+
+    def follow(self, sample: EncoderSample) -> None:
+        # setpoint = position: the drive's own following error (0x60F4) is in the master's samples
+        self.state = AxisState(position=sample.position, velocity=sample.velocity, setpoint=sample.position,
+                               setpoint_velocity=sample.velocity,
+                               at_limit_min=bool(sample.status & AxisStatus.LIMIT_MIN),
+                               at_limit_max=bool(sample.status & AxisStatus.LIMIT_MAX))
+        self.enabled = bool(sample.status & AxisStatus.ENABLED)
+
+    def step(self, dt: float) -> None:
+        pass            # the drive moves the axis
+
+    def command(self, setpoint: float, velocity: float = 0.0) -> None:
+        raise DriveError(f"axis '{self.name}' is a drive on the CAN bus: command it over CANopen")
+
+
 class CanStages:
     """CANopen master (StageBus) to mock drives backed by the world's axes, on one python-can bus."""
 
@@ -110,6 +137,9 @@ class CanStages:
         elif mocked:
             self.rig = MockRig(config.bus, {a.name: world.axes[a.name] for a in mocked}, mocked,
                                simulated=bool(getattr(clock, "is_simulated", False)), steps_axes=False)
+        # axes without a mock drive are real (or third-party) drives: the world follows their encoders
+        self.followed = {a.name: EncoderFollowedAxis(world.axes[a.name]) for a in config.axes if a.name not in mocks}
+        world.axes.update(self.followed)
         self.bus = StageBus(config, clock, on_event=on_event)
         # sim clock, drives in this process: the runner steps the world; while the master parks the
         # drives at close, this object does
@@ -136,7 +166,11 @@ class CanStages:
             self.bus.command(command)
 
     def cycle(self) -> dict[str, EncoderSample]:
-        return self.bus.cycle()
+        samples = self.bus.cycle()
+        for name, axis in self.followed.items():
+            if name in samples:
+                axis.follow(samples[name])
+        return samples
 
     def quick_stop(self, reason: str) -> None:
         self.stopped = True

@@ -188,3 +188,30 @@ def test_master_refuses_a_drive_that_is_not_cia402(e35):
     drive._store(0x1000, 0x20191)
     with pytest.raises(DriveError, match="not a CiA 402 drive"):
         bus.start()
+
+
+def test_the_world_follows_drives_that_are_not_mocks(channel):
+    from needle.drivers.sim.world import World
+    from needle.scenarios.stages import CanStages
+
+    rack = E35Rack(list(NODES.values()), start_counts=[int(0.02 * CPM), 0, 0, 0], interface="virtual",
+                   channel=channel).start()
+    world = World(seed=1)
+    stages = CanStages(world, WallClock(), master_config(channel), mocks=())
+    try:
+        stages.start()
+        samples = stages.cycle()
+        bus = stages.bus
+        t0 = bus.clock.now()
+        bus.run_until(lambda: bus.clock.now() - t0 > 0.4, timeout=3.0,
+                      each_cycle=lambda s: bus.set_target("needle", 0.02 + 0.002 * min(bus.clock.now() - t0, 0.2)))
+        samples = stages.cycle()
+        assert world.axes["needle"].position == pytest.approx(samples["needle"].position)
+        assert world.axes["needle"].position == pytest.approx(0.0204, abs=2 / CPM)
+        world.step(0.1)                      # the world does not move a drive's axis by itself
+        assert world.axes["needle"].position == pytest.approx(samples["needle"].position)
+        with pytest.raises(DriveError, match="over CANopen"):
+            world.axes["probe_x"].command(0.01)
+    finally:
+        stages.close()
+        rack.close()

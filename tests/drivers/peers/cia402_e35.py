@@ -6,7 +6,7 @@ shares no code or constants with `drivers/`. It has none of the project's object
 echo 0x2010, no velocity offset 0x60B1), as a drive from another vendor would not.
 
 The mechanics are ideal: in CSP the target sent with one SYNC is the position actual at the next
-(the drive interpolates over one cycle); PP moves at the profile velocity; quick stop and fault
+(the drive interpolates linearly over the interpolation period 0x60C2, by its own clock); PP moves at the profile velocity; quick stop and fault
 reaction brake at 0x6085. Everything advances at SYNC. Heartbeats come from canopen's own producer
 on the wall clock, as a real drive's come from its own clock.
 
@@ -72,6 +72,8 @@ class E35Drive:
                 self.position = float(self.start_counts)   # counts
                 self.velocity = 0.0                         # counts/s
                 self.demand = self.position
+            self.csp_goal = None                            # CSP: the target being interpolated to
+            self.last_sync = None                           # monotonic time of the last SYNC
             self.state = SWITCH_ON_DISABLED
             self.last_cw = 0
             self.pending: dict[int, bytes] = {}             # RPDO data until the next SYNC
@@ -163,14 +165,19 @@ class E35Drive:
             if self.node.nmt.state != "OPERATIONAL":
                 return
             self.syncs += 1
-            dt = self._cycle()
+            now = time.monotonic()
+            period = self._cycle()
+            # the time since the last SYNC, as the drive's own clock measures it (a late or early
+            # SYNC moves the axis for the time that really passed, not for the nominal period)
+            elapsed = period if self.last_sync is None else min(now - self.last_sync, 4 * period)
+            self.last_sync = now
             for index, raw in self.pending.items():
                 self.node.data_store.setdefault(index, {})[0] = raw
             self.pending = {}
             if 0x6040 in self.node.data_store:
                 self._controlword(self._param(0x6040))
-            self._move(dt)
-            self._supervise(dt)
+            self._move(elapsed, period)
+            self._supervise(elapsed)
             self._publish()
             for pdo in self.node.tpdo.map.values():
                 kind = pdo.trans_type
@@ -233,7 +240,7 @@ class E35Drive:
             elif enable and self._option(0x605A, 2) in (5, 6, 7, 8) and self.velocity == 0.0:
                 state = ENABLED                                               # 16
         if state == ENABLED and self.state != ENABLED:
-            self.demand, self.pp_target, self.ferr_time = self.position, None, 0.0
+            self.demand, self.pp_target, self.ferr_time, self.csp_goal = self.position, None, 0.0, None
         self.state = state
         if state == ENABLED and new_setpoint:
             mode = self._param(0x6060)
@@ -247,7 +254,7 @@ class E35Drive:
         return min(max(counts, self._param(0x607D, 1)), self._param(0x607D, 2))
 
     # --- motion --------------------------------------------------------------------------------
-    def _move(self, dt: float) -> None:
+    def _move(self, dt: float, period: float) -> None:
         before = self.position
         if self.state in (QUICK_STOP, FAULT_REACTION):
             slower = max(abs(self.velocity) - self._param(0x6085) * dt, 0.0)
@@ -264,7 +271,11 @@ class E35Drive:
             return
         mode = self._param(0x6060)
         if mode == MODE_CSP:
-            self.demand = float(self._limit(self._param(0x607A)))
+            # linear interpolation over the interpolation period (0x60C2) toward the target of the
+            # previous SYNC; the target received for this SYNC is the next goal
+            if self.csp_goal is not None:
+                self.demand += (self.csp_goal - self.demand) * min(dt / period, 1.0)
+            self.csp_goal = float(self._limit(self._param(0x607A)))
         elif mode == MODE_PP and self.pp_target is not None:
             step = self._param(0x6081) * dt
             remaining = self.pp_target - self.demand
