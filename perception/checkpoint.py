@@ -53,7 +53,11 @@ def read_checkpoint(path: str | Path) -> tuple[ModelConfig, dict[str, torch.Tens
     if payload.get("version") != VERSION:
         raise DataError(f"checkpoint {path}: format version {payload.get('version')!r}, this build reads {VERSION}")
     try:
-        config = validate(ModelConfig, json.loads(payload["config"]), source=f"checkpoint {path} config")
+        stored = json.loads(payload["config"])
+        if isinstance(stored, dict):
+            # saved before SSMX-Corr had a layout switch: those weights learned the per-submap scan
+            stored.setdefault("xcorr_scan", "per_submap")
+        config = validate(ModelConfig, stored, source=f"checkpoint {path} config")
         meta = json.loads(payload.get("meta") or "{}")
     except (KeyError, TypeError, json.JSONDecodeError, ConfigError) as exc:
         raise DataError(f"checkpoint {path}: bad model config ({exc})") from None

@@ -8,6 +8,12 @@ In every direction m comes first, in time order (it is a time series, not an ima
 alternate pixel by pixel, z's pixel before x_i's: m_1..m_T, z_a, x_a, z_b, x_b, ...
 Ablations: "cis_zmx" (v1) keeps the four directions but orders blocks [z, m, x_i]; "concat" (v2) is a
 single raster sequence [m, z, x_i] without interleaving.
+
+Global layout (the paper's u = Cat_i CIS(z, x_i, m)): one sequence per direction, the n submaps' CIS
+sequences back to back, each with its own m first and its z/x_i interleaving, over the pool
+[m, z, x_1 .. x_n]. Direction k visits the submaps in its own pixel order on the submap grid (row-major,
+column-major and their reverses), so the state carries forward across submaps in directions 0 / 1 and
+backward in 2 / 3: together they reach every submap from every other.
 """
 from __future__ import annotations
 
@@ -37,6 +43,26 @@ def scan_orders(mode: str, motion_tokens: int, height: int, width: int) -> torch
         else:
             raise ValueError(f"unknown scan order {mode!r}; allowed: cis, cis_zmx, concat")
     return torch.tensor(rows)
+
+
+def global_sequences(mode: str, motion_tokens: int, size: int, submaps_per_side: int) -> torch.Tensor:
+    """(K, n L) long tensor: position l of direction k's one sequence holds pool token [k, l], over the pool
+    [m (T'), z (P), x_1 (P) .. x_n (P)], submaps numbered row-major as `unfold_submaps` gives them."""
+    local = scan_orders(mode, motion_tokens, size, size)                    # (K, L) over [m, z, x_i]
+    pixels = size * size
+    is_x = local >= motion_tokens + pixels
+    visits = pixel_orders(submaps_per_side, submaps_per_side)
+    return torch.stack([torch.cat([torch.where(is_x[k], local[k] + i * pixels, local[k]) for i in visits[k]])
+                        for k in range(local.shape[0])])
+
+
+def token_positions(sequences: torch.Tensor, pool_size: int) -> torch.Tensor:
+    """(K, L) pool indices -> (K, pool_size): where in direction k's sequence each pool token sits (the
+    inverse scan). For a token that occurs more than once (m and z in the global layout) one of its
+    positions; SSMX-Corr only reads back the x tokens, which occur once."""
+    positions = torch.full((sequences.shape[0], pool_size), -1, dtype=torch.long)
+    positions.scatter_(1, sequences, torch.arange(sequences.shape[1]).expand_as(sequences).contiguous())
+    return positions
 
 
 def inverse_orders(orders: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ from needle.config import StrictModel
 from needle.errors import ConfigError
 
 ScanOrder = Literal["cis", "cis_zmx", "concat"]
+XCorrScan = Literal["global", "per_submap"]
 Correlation = Literal["ssm", "conv"]
 Motion = Literal["displacement", "absolute", "none"]
 Backbone = Literal["resnet50", "lite"]
@@ -52,6 +53,13 @@ class ModelConfig(StrictModel):
     absolute_scale_px: float = Field(256.0, gt=0)         # v5 raw coordinates are hundreds of px
     # Ablations: v1 scan_order="cis_zmx", v2 scan_order="concat", v3 correlation="conv".
     scan_order: ScanOrder = "cis"
+    # SSMX-Corr sequence layout. "global" (the paper's Sec. III-C): one sequence per direction,
+    # u = Cat_i CIS(z, x_i, m), so the scan's state carries from submap to submap (its "global search");
+    # with scan_order="concat" the one sequence is [m, z, x] over the whole search map. "per_submap": every
+    # submap scanned on its own (the state starts from zero in each), an ablation and the layout of
+    # checkpoints saved before this field existed (they load as "per_submap"). Same token count for
+    # cis / cis_zmx, so the same scan cost.
+    xcorr_scan: XCorrScan = "global"
     correlation: Correlation = "ssm"
     scan_backend: ScanBackend = "auto"
     head_channels: int = Field(128, ge=4)                 # prediction head hidden width
@@ -103,7 +111,18 @@ class ModelConfig(StrictModel):
 
     @property
     def sequence_length(self) -> int:
+        """Tokens of one CIS(z, x_i, m) (one submap's sequence in the per_submap layout)."""
         return self.motion_tokens + 2 * self.template_feat ** 2
+
+    @property
+    def scan_sequences(self) -> tuple[int, int]:
+        """(sequences per head and frame, tokens per sequence) that SSMX-Corr hands to the selective scan."""
+        submaps = self.submaps_per_side ** 2
+        if self.xcorr_scan == "per_submap":
+            return submaps * self.directions, self.sequence_length
+        if self.scan_order == "concat":      # [m, z, x]: the whole search map once
+            return 1, self.motion_tokens + self.template_feat ** 2 + self.search_feat ** 2
+        return self.directions, submaps * self.sequence_length
 
 
 PAPER = dict(name="paper", backbone="resnet50", backbone_stride=16, dim=128, expand=2, heads=4, state=16,
@@ -118,7 +137,7 @@ PRESETS = {"paper": PAPER, "lite": LITE}
 VARIANTS = {
     "baseline": {},
     "v1": {"scan_order": "cis_zmx"},          # CIS with order [z, m, x_i]
-    "v2": {"scan_order": "concat"},           # no CIS: plain concatenation [m, z, x_i]
+    "v2": {"scan_order": "concat"},           # no CIS, one direction: [m, z, x] (per_submap: [m, z, x_i] each)
     "v3": {"correlation": "conv"},            # ConvX-Corr (SiamRPN++ depthwise) instead of SSMX-Corr
     "v4": {"motion": "none"},                 # no motion descriptor
     "v5": {"motion": "absolute"},             # raw absolute top-left positions instead of displacements

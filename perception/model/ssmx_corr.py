@@ -1,10 +1,15 @@
 """SSMX-Corr (paper Sec. III-C) and the ConvX-Corr ablation (v3).
 
-SSMXCorr: the search map x is unfolded into n submaps x_i of z's size (stride H_z / 2); for each x_i the
-scan orders of `cis.py` build K sequences over [m, z, x_i]; a selective SSM (per direction: input-
-dependent B, C and Delta = softplus(bias + Linear(x)), learned A = -exp(A_log), ZOH, skip D) runs over
-every sequence; the inverse scan separates the outputs, z-hat and m-hat are dropped, the K directions
-of x_i-hat are averaged and the submaps folded back (overlaps averaged).
+SSMXCorr: the search map x is unfolded into n submaps x_i of z's size (stride H_z / 2); the scan orders
+of `cis.py` build K directions of CIS(z, x_i, m); a selective SSM (per direction: input-dependent B, C
+and Delta = softplus(bias + Linear(x)), learned A = -exp(A_log), ZOH, skip D) runs over the sequences;
+the inverse scan separates the outputs, z-hat and m-hat are dropped, the K directions of x_i-hat are
+averaged and the submaps folded back (overlaps averaged).
+
+Layouts (ModelConfig.xcorr_scan): "global" scans one sequence per direction, u = Cat_i CIS(z, x_i, m),
+so the state carries across submaps (the paper's global search); with scan_order="concat" (v2) that
+one sequence is [m, z, x] over the whole, not unfolded, search map. "per_submap" scans each submap's
+CIS on its own (n sequences per direction, the state restarting at zero in each).
 
 Projections (x_proj, dt_proj) are per token, so they are computed once on the token pool
 [m, z, x_1..x_n] and gathered into the sequences rather than recomputed for every copy of z and m.
@@ -17,7 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from needle.perception.model.cis import fold_submaps, inverse_orders, scan_orders, unfold_submaps
+from needle.perception.model.cis import (fold_submaps, global_sequences, scan_orders, token_positions,
+                                         unfold_submaps)
 from needle.perception.model.config import ModelConfig
 from needle.perception.scan import selective_scan
 
@@ -42,13 +48,24 @@ class SSMXCorr(nn.Module):
         self.pixels = self.hz * self.hz
         channels, state, rank = config.inner, config.state, config.rank
         self.K, self.D, self.N, self.R = config.directions, channels, state, rank
-        orders = scan_orders(config.scan_order, self.motion_tokens, self.hz, self.hz)
-        inverse = inverse_orders(orders)
-        self.register_buffer("orders", orders, persistent=False)                    # (K, L)
-        self.register_buffer("x_positions", inverse[:, self.motion_tokens + self.pixels:].contiguous(),
-                             persistent=False)                                       # (K, P)
-        n = config.submaps_per_side ** 2
-        self.register_buffer("pool_index", self._pool_index(orders, n), persistent=False)  # (n, K, L)
+        side = config.submaps_per_side
+        # v2 in the global layout is [m, z, x] over the whole search map: nothing to unfold
+        self.whole_map = config.xcorr_scan == "global" and config.scan_order == "concat"
+        search_tokens = self.hx * self.hx if self.whole_map else side * side * self.pixels
+        pool_size = self.motion_tokens + self.pixels + search_tokens
+        if config.xcorr_scan == "per_submap":
+            orders = scan_orders(config.scan_order, self.motion_tokens, self.hz, self.hz)    # (K, L)
+            sequences = self._per_submap_index(orders, side * side)                       # (n, K, L)
+            positions = token_positions(orders, self.motion_tokens + 2 * self.pixels)
+        else:
+            full = torch.arange(pool_size).unsqueeze(0) if self.whole_map else \
+                global_sequences(config.scan_order, self.motion_tokens, self.hz, side)      # (K, n L)
+            sequences = full.unsqueeze(0)                                                  # (1, K, n L)
+            positions = token_positions(full, pool_size)
+        self.register_buffer("pool_index", sequences, persistent=False)      # (S, K, L): S sequences per item
+        # where each x token of a sequence sits in it: (K, P) per submap, or (K, n P) / (K, H_x W_x) global
+        self.register_buffer("x_positions", positions[:, self.motion_tokens + self.pixels:].contiguous(),
+                             persistent=False)
         K = self.K
         self.x_proj = nn.Parameter(torch.empty(K, rank + 2 * state, channels))
         self.dt_proj = nn.Parameter(torch.empty(K, channels, rank))
@@ -66,7 +83,7 @@ class SSMXCorr(nn.Module):
         with torch.no_grad():
             self.dt_bias.copy_(dt + torch.log(-torch.expm1(-dt)))
 
-    def _pool_index(self, orders: torch.Tensor, n: int) -> torch.Tensor:
+    def _per_submap_index(self, orders: torch.Tensor, n: int) -> torch.Tensor:
         shared = self.motion_tokens + self.pixels
         index = orders.unsqueeze(0).repeat(n, 1, 1)
         is_x = index >= shared
@@ -76,29 +93,37 @@ class SSMXCorr(nn.Module):
     def forward(self, x: torch.Tensor, z: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
         """x (B, D, H_x, W_x), z (B, D, P), m (B, D, T') or None -> x-hat (B, D, H_x, W_x)."""
         batch = x.shape[0]
-        submaps = unfold_submaps(x, self.hz)                                  # (B, n, D, P)
-        n = submaps.shape[1]
-        parts = ([m] if self.motion_tokens else []) + [z, submaps.permute(0, 2, 1, 3).reshape(batch, self.D, -1)]
+        if self.whole_map:
+            search = x.flatten(2)                                             # (B, D, H_x W_x)
+        else:
+            submaps = unfold_submaps(x, self.hz)                              # (B, n, D, P)
+            n = submaps.shape[1]
+            search = submaps.permute(0, 2, 1, 3).reshape(batch, self.D, -1)
+        parts = ([m] if self.motion_tokens else []) + [z, search]
         pool = torch.cat(parts, dim=2)                                        # (B, D, L_pool)
         proj = torch.einsum("bdl,kcd->bkcl", pool, self.x_proj)              # (B, K, R + 2N, L_pool)
         dt_low, Bp, Cp = proj.split([self.R, self.N, self.N], dim=2)
         # softplus on the pool, before the gather: the same values, computed once per token
         dt = F.softplus(torch.einsum("bkrl,kdr->bkdl", dt_low, self.dt_proj) + self.dt_bias.unsqueeze(-1))
-        K, L = self.K, self.orders.shape[1]
+        index = self.pool_index                                               # (S, K, L)
+        S, K, L = index.shape
         kk = torch.arange(K, device=x.device).view(1, K, 1)
-        index = self.pool_index                                               # (n, K, L)
-        # Advanced indexing puts the (n, K, L) index dims first: (n, K, L, B, ch).
-        u = pool[:, :, index].permute(0, 2, 3, 1, 4)                          # (B, n, K, D, L)
-        delta = dt[:, kk, :, index].permute(3, 0, 1, 4, 2)                    # (B, n, K, D, L)
-        Bs = Bp[:, kk, :, index].permute(3, 0, 1, 4, 2)                       # (B, n, K, N, L)
+        # Advanced indexing puts the (S, K, L) index dims first: (S, K, L, B, ch).
+        u = pool[:, :, index].permute(0, 2, 3, 1, 4)                          # (B, S, K, D, L)
+        delta = dt[:, kk, :, index].permute(3, 0, 1, 4, 2)                    # (B, S, K, D, L)
+        Bs = Bp[:, kk, :, index].permute(3, 0, 1, 4, 2)                       # (B, S, K, N, L)
         Cs = Cp[:, kk, :, index].permute(3, 0, 1, 4, 2)
-        rows = batch * n
+        rows = batch * S
         y = self.scan(u.reshape(rows, K * self.D, L), delta.reshape(rows, K * self.D, L),
                       -torch.exp(self.A_log), Bs.reshape(rows, K, self.N, L), Cs.reshape(rows, K, self.N, L),
                       self.skip)
-        y = y.view(batch, n, K, self.D, L)
-        positions = self.x_positions.view(1, 1, K, 1, -1).expand(batch, n, K, self.D, -1)
-        x_hat = torch.gather(y, 4, positions).mean(dim=2)                     # (B, n, D, P)
+        y = y.view(batch, S, K, self.D, L)
+        positions = self.x_positions.view(1, 1, K, 1, -1).expand(batch, S, K, self.D, -1)
+        x_hat = torch.gather(y, 4, positions).mean(dim=2)                     # (B, S, D, Q)
+        if self.whole_map:
+            return x_hat.view(batch, self.D, self.hx, self.hx)
+        if S == 1:                                                            # global: Q = n P, submap-major
+            x_hat = x_hat.view(batch, self.D, n, self.pixels).transpose(1, 2)
         return fold_submaps(x_hat, self.hz, self.hx)
 
 

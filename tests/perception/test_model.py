@@ -1,4 +1,7 @@
-"""MambaXCTrack: SSMX-Corr against a naive per-submap loop, ablation switches, shapes, decode/targets."""
+"""MambaXCTrack: SSMX-Corr (global and per-submap layouts) against naive loops, how far a change reaches
+through the scan, the shipped per-submap checkpoints bit for bit, ablation switches, shapes, decode/targets."""
+from pathlib import Path
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -31,62 +34,240 @@ def run(model, *args):
         return model.eval()(*args)
 
 
-def naive_ssmx_corr(corr: SSMXCorr, x, z, m):
-    """Build each submap's four sequences with flips/transposes, scan each one, undo, average, fold."""
+def scan_dir(t, k):
+    """Direction k's order of a (B, D, H, W) map as a (B, D, H W) sequence (row/column-major, reversed)."""
+    t = t.transpose(2, 3) if k in (1, 3) else t
+    t = t.flatten(2)
+    return t.flip(2) if k in (2, 3) else t
+
+
+def unscan_dir(seq, k, side):
+    seq = seq.flip(2) if k in (2, 3) else seq
+    grid = seq.view(*seq.shape[:2], side, side)
+    return grid.transpose(2, 3) if k in (1, 3) else grid
+
+
+def scan_sequence(corr: SSMXCorr, seq, k):
+    """Direction k's selective SSM over one (B, D, L) sequence, projections computed on that sequence."""
+    channels = seq.shape[1]
+    A = -torch.exp(corr.A_log)
+    proj = torch.einsum("bdl,cd->bcl", seq, corr.x_proj[k])
+    dt_low, Bk, Ck = proj.split([corr.R, corr.N, corr.N], dim=1)
+    delta = F.softplus(torch.einsum("brl,dr->bdl", dt_low, corr.dt_proj[k]) + corr.dt_bias[k].view(1, -1, 1))
+    sl = slice(k * channels, (k + 1) * channels)
+    return selective_scan_ref(seq, delta, A[sl], Bk.unsqueeze(1), Ck.unsqueeze(1), corr.skip[sl])
+
+
+def naive_ssmx_corr(corr: SSMXCorr, x, z, m, layout="per_submap"):
+    """Build every direction's sequences with flips/transposes: per submap, or (global) the submaps' CIS
+    sequences back to back, visited in the direction's own order over the submap grid. Scan, undo,
+    drop m-hat and z-hat, average the directions, fold."""
     batch, channels, hx, _ = x.shape
     hz = corr.hz
     stride = hz // 2
+    side = (hx - hz) // stride + 1
+    zmap = z.view(batch, channels, hz, hz)
+    cells = [(r * stride, c * stride) for r in range(side) for c in range(side)]       # row-major submaps
+    x_hat = torch.zeros(len(cells), batch, channels, hz, hz)
+
+    def cis(i, k):
+        r, c = cells[i]
+        pair = torch.stack([scan_dir(zmap, k), scan_dir(x[:, :, r:r + hz, c:c + hz], k)], dim=3).flatten(2)
+        return torch.cat([m, pair], dim=2)                                            # m first, z / x_i alternate
+
+    chunk = m.shape[2] + 2 * hz * hz
+    for k in range(4):
+        if layout == "per_submap":
+            outputs = [(i, scan_sequence(corr, cis(i, k), k)) for i in range(len(cells))]
+        else:
+            visits = scan_dir(torch.arange(side * side).view(1, 1, side, side), k)[0, 0].tolist()
+            y = scan_sequence(corr, torch.cat([cis(i, k) for i in visits], dim=2), k)
+            outputs = [(i, y[:, :, n * chunk:(n + 1) * chunk]) for n, i in enumerate(visits)]
+        for i, y in outputs:
+            x_hat[i] += unscan_dir(y[:, :, m.shape[2] + 1::2], k, hz) / 4               # x-hat_i of direction k
     out = torch.zeros_like(x)
     count = torch.zeros(1, 1, hx, hx)
-    A = -torch.exp(corr.A_log)
-    zmap = z.view(batch, channels, hz, hz)
-    side = (hx - hz) // stride + 1
-    for r in range(side):
-        for c in range(side):
-            xi = x[:, :, r * stride:r * stride + hz, c * stride:c * stride + hz]
-            acc = 0
-            for k in range(4):
-                def scan_dir(t):
-                    t = t.transpose(2, 3) if k in (1, 3) else t
-                    t = t.flatten(2)
-                    return t.flip(2) if k in (2, 3) else t
-                pair = torch.stack([scan_dir(zmap), scan_dir(xi)], dim=3).flatten(2)      # z, x alternate
-                seq = torch.cat([m, pair], dim=2)                                         # m first
-                proj = torch.einsum("bdl,cd->bcl", seq, corr.x_proj[k])
-                dt_low, Bk, Ck = proj.split([corr.R, corr.N, corr.N], dim=1)
-                delta = F.softplus(torch.einsum("brl,dr->bdl", dt_low, corr.dt_proj[k]) + corr.dt_bias[k].view(1, -1, 1))
-                sl = slice(k * channels, (k + 1) * channels)
-                y = selective_scan_ref(seq, delta, A[sl], Bk.unsqueeze(1), Ck.unsqueeze(1), corr.skip[sl])
-                y_x = y[:, :, m.shape[2] + 1::2]                                          # drop m-hat, z-hat
-                y_x = y_x.flip(2) if k in (2, 3) else y_x
-                y_x = y_x.view(batch, channels, hz, hz)
-                acc = acc + (y_x.transpose(2, 3) if k in (1, 3) else y_x)
-            out[:, :, r * stride:r * stride + hz, c * stride:c * stride + hz] += acc / 4
-            count[:, :, r * stride:r * stride + hz, c * stride:c * stride + hz] += 1
+    for i, (r, c) in enumerate(cells):
+        out[:, :, r:r + hz, c:c + hz] += x_hat[i]
+        count[:, :, r:r + hz, c:c + hz] += 1
     return out / count
 
 
-def test_ssmx_corr_equals_naive_per_submap_construction():
-    config = tiny(scan_backend="reference")
-    corr = SSMXCorr(config)
-    gen = torch.Generator().manual_seed(4)
+def corr_inputs(config, seed=4, batch=2):
+    gen = torch.Generator().manual_seed(seed)
     D = config.inner
-    x = torch.randn(2, D, config.search_feat, config.search_feat, generator=gen)
-    z = torch.randn(2, D, config.template_feat ** 2, generator=gen)
-    m = torch.randn(2, D, config.motion_tokens, generator=gen)
+    x = torch.randn(batch, D, config.search_feat, config.search_feat, generator=gen)
+    z = torch.randn(batch, D, config.template_feat ** 2, generator=gen)
+    m = torch.randn(batch, D, config.motion_tokens, generator=gen)
+    return x, z, m
+
+
+@pytest.mark.parametrize("layout", ["global", "per_submap"])
+def test_ssmx_corr_equals_naive_construction(layout):
+    config = tiny(scan_backend="reference", xcorr_scan=layout)
+    corr = SSMXCorr(config)
+    x, z, m = corr_inputs(config)
     with torch.no_grad():
         fast = corr(x, z, m)
-        naive = naive_ssmx_corr(corr, x, z, m)
+        naive = naive_ssmx_corr(corr, x, z, m, layout)
     torch.testing.assert_close(fast, naive, rtol=1e-4, atol=1e-5)
+    assert config.scan_sequences == ((4, 9 * config.sequence_length) if layout == "global"
+                                     else (9 * 4, config.sequence_length))
 
 
-def test_ssmx_corr_cpu_kernel_and_reference_backends_agree():
-    model_ref = build_model(tiny(scan_backend="reference"))
-    model_cpu = build_model(tiny(scan_backend="cpu"))
+def test_global_sequence_is_the_paper_cis_of_every_submap_back_to_back():
+    """Paper Fig. 3 with z, x_i 4 x 4 and two motion tokens, on a 2 x 2 grid of submaps: each direction is
+    CIS(z, x_i, m) of the 4 x 4 example for every submap in turn, m first in every chunk."""
+    from needle.perception.model.cis import global_sequences, pixel_orders
+
+    names = ["m1", "m2"] + [f"z{p + 1}" for p in range(16)] + \
+            [f"x{i + 1}_{p + 1}" for i in range(4) for p in range(16)]
+    rows = [" ".join(names[t] for t in row) for row in global_sequences("cis", 2, 4, 2).tolist()]
+    raster = list(range(1, 17))
+    column = [r * 4 + c + 1 for c in range(4) for r in range(4)]
+
+    def cis(i, order):
+        return "m1 m2 " + " ".join(f"z{p} x{i}_{p}" for p in order)
+
+    assert rows[0] == " ".join(cis(i, raster) for i in (1, 2, 3, 4))                  # submaps row-major
+    assert rows[1] == " ".join(cis(i, column) for i in (1, 3, 2, 4))                  # column-major
+    assert rows[2] == " ".join(cis(i, raster[::-1]) for i in (4, 3, 2, 1))            # reversed
+    assert rows[3] == " ".join(cis(i, column[::-1]) for i in (4, 2, 3, 1))
+    assert rows[0].startswith("m1 m2 z1 x1_1 z2 x1_2") and rows[3].startswith("m1 m2 z16 x4_16 z12 x4_12")
+    assert pixel_orders(2, 2)[1] == [0, 2, 1, 3]
+
+
+def per_direction_x_hat(corr: SSMXCorr, x, z, m):
+    """(K, n, B, D, P): each direction's x-hat_i, read from the scan's output through the inverse scan."""
+    captured = {}
+    handle = corr.scan.register_forward_hook(lambda mod, args, out: captured.setdefault("y", out))
+    with torch.no_grad():
+        corr(x, z, m)
+    handle.remove()
+    S, K, L = corr.pool_index.shape
+    batch, P = x.shape[0], corr.pixels
+    n = ((corr.hx - corr.hz) // (corr.hz // 2) + 1) ** 2
+    y = captured["y"].view(batch, S, K, corr.D, L)
+    if S == 1:      # global: x_positions (K, n P), submap-major
+        per = torch.stack([y[:, 0, k][..., corr.x_positions[k]] for k in range(K)])      # (K, B, D, n P)
+        return per.view(K, batch, corr.D, n, P).permute(0, 3, 1, 2, 4)
+    return torch.stack([y[:, :, k][..., corr.x_positions[k]] for k in range(K)]).permute(0, 2, 1, 3, 4)
+
+
+def test_a_change_in_one_submap_reaches_the_others_along_the_scan_and_not_per_submap():
+    """A cell of the top-left corner lies in submap 0 only, one of the bottom-right corner in submap n-1
+    only. Globally the state carries it forward: directions 0 / 1 (which visit submap 0 first) carry a
+    top-left change to every later submap, and directions 2 / 3 carry a bottom-right change to every
+    earlier one, while a direction never reaches back against its own order. Per submap it reaches no
+    other submap at all (exactly 0.0)."""
+    for layout in ("global", "per_submap"):
+        config = tiny(xcorr_scan=layout)
+        corr = SSMXCorr(config)
+        x, z, m = corr_inputs(config, batch=1)
+        base = per_direction_x_hat(corr, x, z, m)
+        for corner, forward in (((0, 0), (0, 1)), ((-1, -1), (2, 3))):
+            changed = x.clone()
+            changed[:, :, corner[0], corner[1]] += 3.0
+            j = 0 if corner == (0, 0) else base.shape[1] - 1
+            reach = (per_direction_x_hat(corr, changed, z, m) - base).abs().amax(dim=(2, 3, 4))   # (K, n)
+            assert (reach[:, j] > 0).all()                                  # its own submap, every direction
+            others = torch.cat([reach[:, :j], reach[:, j + 1:]], dim=1)
+            for k in range(4):
+                if layout == "global" and k in forward:
+                    assert (others[k] > 1e-7).all(), (layout, corner, k, others[k])
+                else:
+                    assert (others[k] == 0.0).all(), (layout, corner, k, others[k])
+        # and through the whole SSMX-Corr: the bottom-right output moves with a top-left input only globally
+        changed = x.clone()
+        changed[:, :, 0, 0] += 3.0
+        with torch.no_grad():
+            far = (corr(changed, z, m) - corr(x, z, m))[..., -1, -1].abs().max()
+        assert (far > 1e-7) if layout == "global" else (far == 0.0)
+
+
+def test_v2_global_is_one_sequence_m_z_x_over_the_whole_search_map():
+    config = tiny("v2", scan_backend="reference")
+    corr = SSMXCorr(config)
+    P, hx = config.template_feat ** 2, config.search_feat
+    assert corr.K == 1 and corr.pool_index.shape == (1, 1, config.motion_tokens + P + hx * hx)
+    assert config.scan_sequences == (1, config.motion_tokens + P + hx * hx)
+    x, z, m = corr_inputs(config)
+    with torch.no_grad():
+        y = scan_sequence(corr, torch.cat([m, z, x.flatten(2)], dim=2), 0)
+        torch.testing.assert_close(corr(x, z, m), y[:, :, config.motion_tokens + P:].view_as(x),
+                                   rtol=1e-5, atol=1e-6)
+    per_submap = SSMXCorr(tiny("v2", xcorr_scan="per_submap"))        # the older form: [m, z, x_i] per submap
+    assert per_submap.pool_index.shape == (9, 1, config.sequence_length)
+
+
+@pytest.mark.parametrize("layout", ["global", "per_submap"])
+def test_ssmx_corr_cpu_kernel_and_reference_backends_agree(layout):
+    model_ref = build_model(tiny(scan_backend="reference", xcorr_scan=layout))
+    model_cpu = build_model(tiny(scan_backend="cpu", xcorr_scan=layout))
     model_cpu.load_state_dict(model_ref.state_dict())
     args = inputs(model_ref.config)
     for key, value in run(model_ref, *args).items():
         torch.testing.assert_close(run(model_cpu, *args)[key], value, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.cuda
+def test_ssmx_corr_cuda_kernel_and_reference_agree_on_the_global_layout():
+    from needle.perception.scan import cuda
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    if not cuda.available():
+        pytest.skip("mamba_ssm not installed")
+    config = tiny(scan_backend="reference")
+    corr_ref = SSMXCorr(config).cuda()
+    corr_cuda = SSMXCorr(tiny(scan_backend="cuda")).cuda()
+    corr_cuda.load_state_dict(corr_ref.state_dict())
+    x, z, m = (t.cuda() for t in corr_inputs(config))
+    with torch.no_grad():
+        torch.testing.assert_close(corr_cuda(x, z, m), corr_ref(x, z, m), rtol=1e-4, atol=1e-5)
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "perception" / "checkpoints"
+FIXTURE = Path(__file__).parent / "fixtures" / "per_submap_outputs.pt"
+
+
+def test_shipped_checkpoints_load_as_per_submap_and_give_the_old_outputs_bit_for_bit():
+    """The fixture holds the head maps of the shipped lite / lite_v4 checkpoints computed by the code
+    before the global layout existed (torch 1 thread, seed 13 inputs). Their stored configs have no
+    xcorr_scan: they load as per_submap and must reproduce those maps exactly."""
+    from needle.perception.checkpoint import load_model
+
+    expected = torch.load(FIXTURE, weights_only=True)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for name in ("lite", "lite_v4"):
+            for backend in ("cpu", "reference"):
+                model, _ = load_model(SHIPPED / f"{name}.pt", {"scan_backend": backend})
+                assert model.config.xcorr_scan == "per_submap"
+                c = model.config
+                gen = torch.Generator().manual_seed(13)
+                template = torch.rand(1, 1, c.template_size, c.template_size, generator=gen)
+                search = torch.rand(1, 1, c.search_size, c.search_size, generator=gen)
+                motion = torch.randn(1, c.motion_length, 2, generator=gen) * 3
+                for key, value in run(model, template, search, motion).items():
+                    assert torch.equal(value, expected[f"{name}/{backend}/{key}"]), (name, backend, key)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_new_configs_are_global_and_a_saved_global_model_stays_global(tmp_path):
+    from needle.perception.checkpoint import load_model, read_checkpoint, save_checkpoint
+
+    assert preset("lite").xcorr_scan == "global" and preset("paper").xcorr_scan == "global"
+    model = build_model(tiny())
+    path = save_checkpoint(tmp_path / "global.pt", model)
+    config, _, _ = read_checkpoint(path)
+    assert config.xcorr_scan == "global"
+    loaded, _ = load_model(path)
+    args = inputs(tiny())
+    assert torch.equal(run(loaded, *args)["score"], run(model, *args)["score"])
+    with pytest.raises(ConfigError, match="xcorr_scan"):
+        tiny(xcorr_scan="diagonal")
 
 
 @pytest.mark.parametrize("name", ["lite", "paper"])
@@ -141,15 +322,20 @@ def test_template_and_motion_reach_every_submap_of_ssmx_corr():
 
 @pytest.mark.parametrize("variant", ["v1", "v2"])
 def test_scan_order_variants_change_the_computation(variant):
+    torch.manual_seed(0)
     base = build_model(tiny())
     changed = build_model(tiny(variant))
-    assert changed.heads[0].corr.orders.tolist() != base.heads[0].corr.orders.tolist()
+    assert changed.heads[0].corr.pool_index.tolist() != base.heads[0].corr.pool_index.tolist()
     if variant == "v1":   # same parameter shapes: the same weights give different outputs
         changed.load_state_dict(base.state_dict())
+        x, z, m = corr_inputs(tiny())
+        with torch.no_grad():
+            assert (base.heads[0].corr(x, z, m) - changed.heads[0].corr(x, z, m)).abs().max() > 1e-3
     else:                 # v2: one direction, one set of SSM parameters
         assert changed.heads[0].corr.K == 1 and changed.heads[0].corr.A_log.shape[0] == tiny().inner
     args = inputs(tiny())
-    assert not torch.allclose(run(base, *args)["score"], run(changed, *args)["score"])
+    # end to end the random-init heads damp the difference (~1e-5 on scores ~2); float noise is ~1e-7
+    assert (run(base, *args)["score"] - run(changed, *args)["score"]).abs().max() > 1e-6
 
 
 def test_convx_corr_variant_is_depthwise_cross_correlation():
@@ -183,7 +369,7 @@ def test_motion_variants_raw_and_queue_lengths():
         template, search, _ = inputs(config)
         maps = run(model, template, search, torch.randn(2, length, 2))
         assert maps["score"].shape[-1] == config.search_feat
-        assert model.heads[0].corr.orders.shape[1] == length // 2 + 2 * config.template_feat ** 2
+        assert model.heads[0].corr.pool_index.shape[2] == 9 * (length // 2 + 2 * config.template_feat ** 2)
 
 
 def test_every_variant_of_the_lite_preset_builds_and_a_short_history_is_padded_at_the_oldest_end():
