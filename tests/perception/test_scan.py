@@ -68,6 +68,36 @@ def test_dispatch_backends_agree_and_unknown_backend_is_refused():
         selective_scan(*args, backend="gpu-magic")
 
 
+class _OnCuda(torch.Tensor):
+    """A CPU tensor that says it is on CUDA: the auto backend's choice without a GPU."""
+
+    @property
+    def is_cuda(self):
+        return True
+
+
+def test_auto_backend_warns_when_cuda_tensors_fall_back_to_the_reference(monkeypatch):
+    import warnings
+
+    from needle.perception.scan import ScanFallbackWarning, cuda
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(cuda, "_mamba_selective_scan", None)
+    monkeypatch.setattr(cuda, "_IMPORT_ERROR", "mamba_ssm is not installed")
+    args = make_inputs(2, 1, 3, 9, 4)
+    on_cuda = [args[0].as_subclass(_OnCuda)] + args[1:]
+    with pytest.warns(ScanFallbackWarning, match=r"mamba_ssm is not installed.*reference.*\.\[cuda\]"):
+        y = selective_scan(*on_cuda, backend="auto")
+    torch.testing.assert_close(y.as_subclass(torch.Tensor), selective_scan_ref(*args))
+    # with mamba_ssm there, the same call takes the fused kernel and says nothing
+    calls = []
+    monkeypatch.setattr(cuda, "_mamba_selective_scan", lambda *a, **k: calls.append(a) or a[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        selective_scan(*on_cuda, backend="auto")
+        selective_scan(*args, backend="auto")            # CPU tensors: the numba kernel, no warning
+    assert len(calls) == 1
+
+
 def test_no_skip_means_zero_skip():
     args = make_inputs(1, 1, 2, 5, 2)
     no_skip = selective_scan_cpu(*args[:5], None)
