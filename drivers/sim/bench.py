@@ -24,7 +24,9 @@ import numpy as np
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, metavar="N",
-                        help="frames per measurement (default 300, --quick 40)")
+                        help="frames per measurement (default 300, --quick 40; physics: 8, --quick 2)")
+    parser.add_argument("--renderer", default="fast", choices=("fast", "physics"),
+                        help="physics: the evaluation-only physics renderer against the fast one (physics/bench.py)")
 
 
 def _naive_frame(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
@@ -51,6 +53,9 @@ def _randomised(sequence, probe_kind: str):
 
 
 def run(args: argparse.Namespace) -> dict:
+    if getattr(args, "renderer", "fast") == "physics":
+        from needle.drivers.sim.physics.bench import run as physics_run
+        return physics_run(args)
     from needle.drivers.sim.render import Renderer
     from needle.drivers.sim.sequences import SequenceSetup, frames, plan
 

@@ -100,4 +100,8 @@ def test_same_seed_same_frames_other_seed_other_frames():
     b = renderer(world, seed=1).render(scene)
     c = renderer(world, seed=2).render(scene)
     assert np.array_equal(a, b)
-    assert correlation(a.astype(float), c.astype(float)) < 0.2
+    # another seed: other tissue (compare the speckle, without the depth profile both share)
+    def speckle_of(image):
+        rows = image[40:].astype(float)
+        return rows - rows.mean(axis=1, keepdims=True)
+    assert abs(correlation(speckle_of(a), speckle_of(c))) < 0.1

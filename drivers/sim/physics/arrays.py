@@ -29,13 +29,14 @@ from needle.drivers.sim.scan import ScanGeometry
 
 class ScannerParams(StrictModel):
     """The physics scanner's acquisition settings. Unset values take the defaults of the probe kind:
-    linear like an L7-4 (5.2 MHz, 0.298 mm pitch), convex like a C5-2 (3.57 MHz, 0.508 mm pitch)."""
+    linear like an L7-4 (5.2 MHz, 0.298 mm pitch, receive F 1.0), convex like a C5-2 (3.57 MHz,
+    0.508 mm pitch, receive F 1.5); one unsteered transmit (compounding: several angles)."""
 
     centre_frequency: Optional[float] = Field(None, gt=0.5e6, le=20e6, description="Hz")
     fractional_bandwidth: float = Field(0.65, gt=0.1, le=1.5, description="two-way -6 dB bandwidth / fc")
     pitch: Optional[float] = Field(None, gt=0.05e-3, le=2e-3, description="element pitch, m")
     kerf_fraction: float = Field(0.1, ge=0, lt=1, description="gap between elements / pitch")
-    receive_f_number: float = Field(1.5, gt=0.3, le=10, description="dynamic receive aperture: range / width")
+    receive_f_number: Optional[float] = Field(None, gt=0.3, le=10, description="dynamic receive aperture: range / width")
     receive_apodisation: Literal["hann", "rect"] = Field("hann", description="weighting over the receive aperture")
     channels: int = Field(128, ge=8, le=512, description="most elements summed for one pixel")
     acceptance_deg: float = Field(40.0, gt=5, le=89,
@@ -47,8 +48,11 @@ class ScannerParams(StrictModel):
 
     def resolved(self, kind: str) -> "ScannerParams":
         linear = kind == "linear"
+        # receive F-number 1 (linear): a shaft up to ~13 deg off the face still mirrors its echo into the
+        # aperture, steeper ones fade, as on a scanner; convex 1.5 (its acceptance angle limits it anyway)
         defaults = {"centre_frequency": 5.2e6 if linear else 3.57e6,
                     "pitch": 0.298e-3 if linear else 0.508e-3,
+                    "receive_f_number": 1.0 if linear else 1.5,
                     "transmit_angles_deg": (0.0,)}
         return self.model_copy(update={k: v for k, v in defaults.items() if getattr(self, k) is None})
 

@@ -209,7 +209,7 @@ class NeedleLook:
     diffuse_amplitude: np.ndarray
 
     @classmethod
-    def draw(cls, medium: MediumParams, rng: np.random.Generator, diffuse_db: float = -14.0,
+    def draw(cls, medium: MediumParams, rng: np.random.Generator, diffuse_db: float = -10.0,
              per_metre: float = 8000.0) -> "NeedleLook":
         count = int(0.4 * per_metre)
         return cls(shaft_db=medium.shaft_db, tip_db=medium.tip_db, diffuse_db=diffuse_db,
