@@ -215,3 +215,22 @@ def test_the_world_follows_drives_that_are_not_mocks(channel):
     finally:
         stages.close()
         rack.close()
+
+
+def test_master_refuses_a_drive_without_the_configured_mode(e35):
+    rack, bus = e35()
+    rack.drives[NODES["probe_z"]]._store(0x6502, 0x21)        # PP and homing only, no CSP
+    with pytest.raises(DriveError, match=r"node 24.*does not support CSP \(0x6502 = 0x21\)"):
+        bus.start()
+
+
+def test_master_checks_the_expected_identity(channel):
+    rack = E35Rack(list(NODES.values()), interface="virtual", channel=channel).start()
+    extra = "vendor_id = 0x29C\n"       # the last axis table in the text is probe_z's
+    bus = StageBus(master_config(channel, extra=extra), WallClock())
+    try:
+        with pytest.raises(DriveError, match=r"vendor_id is 0xFF, the configuration expects 0x29C"):
+            bus.start()
+    finally:
+        bus.close()
+        rack.close()
