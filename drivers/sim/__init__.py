@@ -5,7 +5,13 @@
                      ground truth (no images, no files)
   script.py          open-loop insertion programs (the paper's three cases) that command the axes
   media.py           acoustic presets (phantom, tissue) and their per-sequence spread
-  render.py          B-mode image formation from a world snapshot
+  scan.py            probe geometry (linear, convex) and scan conversion: pixel <-> probe frame
+  structures.py      tissue-fixed distractors in the Scene (reflectors, cysts, sheets, shadowers, tracks)
+  imaging.py         domain randomisation: the documented imaging ranges and one sequence's draw
+  distractors.py     seeded distractor placement around the path, probe sway and elevation drifts
+  render.py          B-mode image formation from a world snapshot (the fast renderer)
+  physics/           a physically based renderer (RF synthesis + delay-and-sum), evaluation only
+  contact_sheets.py  docs/ contact sheets of the randomised renderer
   sequences.py       one sequence: set-up + seeded spread + the frame loop
   dataset_export.py  GOT-10k export, splits, contact sheet (`needle synth`)
   bench.py           `needle bench render`

@@ -79,9 +79,12 @@ def _point(p: np.ndarray) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def draw_structures(rng: np.random.Generator, world, stroke: float, hard: bool) -> Structures:
+def draw_structures(rng: np.random.Generator, world, stroke: float, speed: float, hard: bool) -> Structures:
     """Distractors around the path of the world's needle (world at t = 0, no tissue motion: its W is
-    the tissue frame). Counts: hard / otherwise, each drawn uniformly in the range."""
+    the tissue frame), inserted at `speed` m/s. Counts: hard / otherwise, each drawn uniformly in the
+    range. A shadowing body is sized so the tip passes through its shadow in 1-5 s: laterally
+    (in-plane, the tip or the probe moves sideways) or in elevation (out-of-plane, the probe follows
+    the tip through the body's thickness)."""
     c = world.config
     out_of_plane = c.case == "out_of_plane"
     l0 = world.tip_arc_length
@@ -140,8 +143,12 @@ def draw_structures(rng: np.random.Generator, world, stroke: float, hard: bool) 
     shadowers = []
     scan = world.scan
     probe = world.probe_pose().position
+    crossing = speed * float(np.hypot(*world.direction[:2]))   # m/s the shadow edge passes the tip
     for _ in range(count((1, 1), (0, 1))):          # above the path: the tip passes through its shadow
         p, _ = along(0.2, 0.9)
+        half = float(np.clip(rng.uniform(1.0, 5.0) * crossing / 2.0, 0.5e-3, 4e-3))
+        half_width, half_thickness = (rng.uniform(1.0e-3, 3e-3), half) if out_of_plane else \
+            (half, rng.uniform(3e-3, 8e-3))
         fraction = rng.uniform(0.35, 0.65)
         if scan.linear:
             q = np.array([p[0], p[1], p[2] * fraction])
@@ -152,8 +159,8 @@ def draw_structures(rng: np.random.Generator, world, stroke: float, hard: bool) 
                 / np.linalg.norm(ray)
         if q[2] < 3e-3:
             continue
-        shadowers.append(Shadower(centre=_point(q), half_width=float(rng.uniform(1.0e-3, 3e-3)),
-                                  half_thickness=float(rng.uniform(3e-3, 8e-3)),
+        shadowers.append(Shadower(centre=_point(q), half_width=float(half_width),
+                                  half_thickness=float(half_thickness),
                                   edge_db=float(rng.uniform(10, 18)), attenuation_db=float(rng.uniform(15, 35))))
 
     tracks = []
@@ -161,15 +168,19 @@ def draw_structures(rng: np.random.Generator, world, stroke: float, hard: bool) 
     tip_end = world.path_point(l1)
     direction = (tip_end - entry) / np.linalg.norm(tip_end - entry)
     total = float(np.linalg.norm(tip_end - entry))
-    trace_p, needle_p = (0.6, 0.5) if hard else (0.3, 0.15)
-    if rng.random() < trace_p:                      # a withdrawn needle's track, a few degrees off
+    if hard:   # always one of the two: a trace (50 %), a second needle (30 %) or both (20 %)
+        pick = rng.random()
+        want_trace, want_needle = pick < 0.5 or pick >= 0.8, pick >= 0.5
+    else:
+        want_trace, want_needle = rng.random() < 0.3, rng.random() < 0.15
+    if want_trace:                      # a withdrawn needle's track, a few degrees off
         turn = math.radians(rng.choice([-1, 1]) * rng.uniform(3, 10))
         d = _rotated(direction, turn, out_of_plane)
         start = entry + (np.array([rng.uniform(1.5e-3, 4e-3), 0, 0]) * rng.choice([-1, 1]) if out_of_plane else 0.0)
         end = start + d * total * rng.uniform(0.4, 0.9)
         tracks.append(Track(kind="trace", points=(_point(start), _point(end)), od=c.needle_od,
                             level_db=float(rng.uniform(8, 16))))
-    if rng.random() < needle_p:                     # a second needle beside the path
+    if want_needle:                                 # a second needle beside the path
         turn = math.radians(rng.uniform(-15, 15))
         d = _rotated(direction, turn, out_of_plane)
         side = np.array([1.0, 0.0, 0.0]) if out_of_plane else across(direction)

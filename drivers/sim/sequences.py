@@ -147,7 +147,7 @@ def plan(setup: SequenceSetup, ranges: ImagingRanges | None = None, **world_over
     if imaging is not None:
         medium = medium.model_copy(update=imaging.medium_update())
         hard = setup.conditions == "hard"
-        structures = draw_structures(extra, World(world), stroke, hard=hard)
+        structures = draw_structures(extra, World(world), stroke, setup.speed, hard=hard)
         world = world.model_copy(update={"structures": structures})
         probe_motion = draw_probe_motion(extra, duration, world.beam_half_width, hard=hard)
     return SequencePlan(setup=setup, world=world, program=program, medium=medium,

@@ -203,12 +203,11 @@ def test_hard_test_set_has_invisible_stretches_distractors_and_whole_insertions(
     assert len(preset_.setups) == 18 and preset_.frame_step == 1 and preset_.only_split == "test"
     absent = total = 0
     runs = []
-    with_tracks = 0
     for setup in preset_.setups[::3]:
         sequence = plan(setup)
         counts = sequence.world.structures.counts()
-        assert counts["reflectors"] >= 3 and counts["sheets"] >= 1
-        with_tracks += counts["needle_tracks"] + counts["retraction_traces"] > 0
+        assert counts["reflectors"] >= 3 and counts["sheets"] >= 1 and counts["shadowers"] <= 1
+        assert counts["needle_tracks"] + counts["retraction_traces"] >= 1
         flags = np.array([w.ground_truth().absent for w, _ in frames(sequence)])
         assert len(flags) == sequence.frame_count and 300 <= len(flags) <= 1500   # the whole insertion
         absent += flags.sum()
@@ -217,7 +216,6 @@ def test_hard_test_set_has_invisible_stretches_distractors_and_whole_insertions(
         runs += list((edges[1::2] - edges[::2]) / 30.0)
     assert absent / total >= 0.10
     assert any(1.0 <= r <= 5.5 for r in runs)                        # stretches of 1-5 s
-    assert with_tracks >= 2
 
 
 def test_synth_refuses_the_physics_renderer_for_training_presets(tmp_path, capsys):
