@@ -14,7 +14,22 @@ search region of ~3 boxes in each direction; at 30 frames/s even 20 mm/s inserti
 0.3 mm/px) stays well inside it, and the floor keeps context around tiny boxes.
 
 Motion. The tracker keeps the MotionQueue of its own past outputs (top-left corners), zero-padded at
-the start, and feeds the T x 2 descriptor to every forward pass, as in the paper.
+the start, and feeds the T x 2 descriptor to every forward pass, as in the paper. Only trusted frames
+(calibrated confidence >= low_confidence) add motion; every other frame repeats the last trusted
+corner, so the prompt never carries a coasted box or a noise peak. A motion model therefore needs every
+frame of a sequence: `require_every_frame` refuses sparse exports for it.
+
+Confidence. The model's raw score-map peak goes through the checkpoint's calibration
+(perception/calibration.py) to the probability that the tip is within 1 mm; `low_confidence` is a
+threshold on that probability. Each TipObservation carries both values and a status (perception/types.py).
+
+Coasting (off by default). While low, the reported box moves with the trusted motion for at most
+`lost_after_frames` frames and never leaves the image or its valid (non-black) area; then "lost".
+
+Re-detection. After `redetect_after` low frames the tracker looks wider (perception/redetect.py): the
+init template over the whole frame at reduced scale, or along a needle axis the caller sets with
+`set_axis`; every candidate is moved to the distal end of its bright line and checked with a forward
+pass. It costs up to `redetect_candidates` forward passes on the frames where it runs, none otherwise.
 """
 from __future__ import annotations
 
@@ -37,6 +52,10 @@ from needle.perception.model import MambaXCTrack, MotionQueue
 from needle.perception.types import NeedleAxis, TipObservation
 
 
+# A re-detection candidate the model is not confident about is taken only when the image shows a tip
+# there: template correlation and tip-end cue (perception/redetect.py) at least these.
+REDETECT_MIN_MATCH = 0.5
+REDETECT_MIN_TIP_CUE = 0.6
 # The needle's distal direction (for the tip-end cue) is re-measured every this many trusted frames.
 DIRECTION_REFRESH_FRAMES = 15
 
@@ -336,7 +355,9 @@ class Tracker:
             (self._mask is None or redetect.inside(self._mask, centre))
         if self._low_run <= cfg.lost_after_frames and in_view:
             return moved, "coasting"
-        self._coast_velocity = (0.0, 0.0)     # once stopped, a coast never resumes until the tip is seen
+        # once stopped, a coast never resumes until the tip is seen: no velocity, and the low run at its
+        # limit so that the next low frame is "lost" as well
+        self._coast_velocity = (0.0, 0.0)
         self._low_run = max(self._low_run, cfg.lost_after_frames)
         return (x, y, w, h), "lost"
 
@@ -361,7 +382,8 @@ class Tracker:
         and the current estimate itself; each one is first moved along the needle to the distal end of
         its bright line (the tip is where the line stops, not any point on it), then checked with a
         forward pass and scored by the mean of calibrated confidence, template correlation and the
-        tip-end cue."""
+        tip-end cue; the best one is taken if it beats the current estimate by `redetect_margin` and
+        either the model is confident there or both image cues say "tip"."""
         cfg = self.config
         smoothed = redetect.smooth(image, self._scale)
         direction = redetect.axis_direction(self._axis) if self._axis is not None else self._direction
@@ -376,11 +398,14 @@ class Tracker:
         starts += [(u, v) for u, v, _ in self._matcher.peaks(
             response, cfg.redetect_candidates, separation, self._mask, self._axis, band_px=self._side / 2)]
 
-        def score(box, confidence) -> float:
+        def cues(box) -> tuple[float, float]:
             centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
             match = max(self._matcher.value_at(response, centre), 0.0)
-            tip_cue = redetect.endness(smoothed, centre, direction, self._scale) if direction is not None else 0.5
-            return (confidence + match + tip_cue) / 3.0
+            tip_cue = redetect.endness(smoothed, centre, direction, self._scale) if direction is not None else 0.0
+            return match, tip_cue
+
+        def score(box, confidence) -> float:
+            return (confidence + sum(cues(box))) / 3.0
 
         best, best_score = None, score(current_box, current_confidence)
         baseline = best_score
@@ -400,4 +425,10 @@ class Tracker:
                 best, best_score = (box, raw, confidence), value
         if best is None or best_score < baseline + cfg.redetect_margin:
             return None
-        return best
+        # A jump needs the model's word (a confident candidate) or, without it, an image that shows a tip
+        # there: a line that ends (tip-end cue) and looks like the template. Otherwise (the tip shadowed
+        # or out of plane) the best candidate is only the best noise, and staying is better than jumping.
+        match, tip_cue = cues(best[0])
+        if best[2] >= cfg.low_confidence or (match >= REDETECT_MIN_MATCH and tip_cue >= REDETECT_MIN_TIP_CUE):
+            return best
+        return None

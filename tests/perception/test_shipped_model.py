@@ -24,7 +24,9 @@ def test_shipped_model_tracks_a_simulated_sequence(quick_dataset):
     scores = []
     for sequence in sequences:
         run = run_sequence(Tracker.from_checkpoint(default_checkpoint()), sequence)
-        keep = [i > 0 for i in range(len(sequence))]
+        # scored where the tip is visible: the tracker does not coast by default, so on shadowed frames
+        # its box is the model's guess (the tracker says so with a low confidence)
+        keep = [i > 0 and not sequence.absent[i] for i in range(len(sequence))]
         scores.append(score(run.boxes, sequence.boxes, sequence.mm_per_px, mask=keep))
     mean_error_mm = sum(s.tip_error_mm_mean for s in scores) / len(scores)
     assert mean_error_mm < 2.0, json.dumps([s.summary() for s in scores])
