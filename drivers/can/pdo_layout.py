@@ -85,6 +85,12 @@ def check_writable_layout(od, layout: PdoLayout, who: str) -> None:
             if com_base + number - 1 not in od or map_base + number - 1 not in od:
                 raise DriveError(f"{who}: the EDS has no {kind}{number} (objects 0x{com_base + number - 1:04X}/"
                                  f"0x{map_base + number - 1:04X}); the master needs {kind}1 and {kind}2")
+            entries = [sub for sub in od[map_base + number - 1].subindices.values() if sub.subindex > 0]
+            if len(entries) < len(indices) or not all(sub.writable for sub in entries[:len(indices)]):
+                raise DriveError(f"{who}: {kind}{number}'s mapping (0x{map_base + number - 1:04X}) has "
+                                 f"{sum(sub.writable for sub in entries)} writable entries, the master needs "
+                                 f"{len(indices)}; set drives.configure_pdos = false if the drive's own "
+                                 "mapping carries the objects")
             bits = 0
             for index in indices:
                 obj = od.get(index)

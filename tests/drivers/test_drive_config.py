@@ -127,3 +127,13 @@ def test_canopen_api_the_master_relies_on():
     for name in ("map", "enabled", "cob_id", "predefined_cob_id", "trans_type", "data", "callbacks"):
         assert hasattr(pdo, name), name
     assert canopen.nmt.COMMAND_TO_STATE[129] == 0 and canopen.nmt.COMMAND_TO_STATE[130] == 0
+
+
+def test_layout_check_needs_enough_writable_mapping_entries():
+    od = canopen.import_od(str(E35), 1)
+    mapping = od[0x1A00]
+    for sub in list(mapping.subindices.values()):
+        if sub.subindex > 0:
+            sub.access_type = "const"
+    with pytest.raises(DriveError, match=r"TPDO1's mapping \(0x1A00\) has 0 writable entries, the master needs 2"):
+        pdo_layout.check_writable_layout(od, pdo_layout.wanted_layout(od, True), "axis")
