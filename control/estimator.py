@@ -368,24 +368,24 @@ class TipEstimator:
     def _behind_reference(self, state: _FilterState, offset: Optional[float], depth: float,
                           slack: float = 0.0) -> float:
         """How far (m) the along-path offset has fallen behind the confirmed track's reference (which
-        may itself fall by progress_drift per metre of travel); 0 where the image cannot see
+        may itself fall by the region's offset drift per metre of travel); 0 where the image cannot see
         along-path motion or there is no track yet."""
         if offset is None or state.offset_ref is None:
             return 0.0
-        reference = state.offset_ref - self.pcfg.progress_drift * abs(depth - state.ref_depth)
+        reference = state.offset_ref - self.region.offset_drift(depth) * abs(depth - state.ref_depth)
         return max(0.0, reference - offset - slack)
 
     def _follow_reference(self, state: _FilterState, offset: Optional[float], depth: float) -> Optional[float]:
         """The track's reference offset follows the smoothed one over REFERENCE_TRAVEL of needle travel
-        (not in time: a held needle keeps it), falling by at most progress_drift per metre: a
-        detection stuck on a fixed point then falls behind it by nearly all of the travel."""
+        (not in time: a held needle keeps it), falling by at most the region's offset drift per metre:
+        a detection stuck on a fixed point then falls behind it by nearly all of the travel."""
         if offset is None:
             return state.offset_ref
         if state.offset_ref is None:
             return offset
         travel = abs(depth - state.ref_depth)
         step = (offset - state.offset_ref) * min(1.0, travel / REFERENCE_TRAVEL)
-        return state.offset_ref + max(step, -self.pcfg.progress_drift * travel)
+        return state.offset_ref + max(step, -self.region.offset_drift(depth) * travel)
 
     def _consistent(self, previous: tuple, current: tuple, confidence: float) -> bool:
         """Two sightings agree with each other and with the needle's motion between them (within twice

@@ -87,6 +87,15 @@ class TipRegion:
                          f"{band.shortest * 1e3:.1f} and {band.longest * 1e3:.1f} mm (allowed "
                          f"{allowed * 1e3:.1f} mm: bending, registration, tracker noise)", miss - allowed)
 
+    def offset_drift(self, depth: float) -> float:
+        """How fast (m per m of travel) a true tip's along-path offset, as the image sees it, may fall:
+        the axial loss (progress_drift) plus, where the axis leaves the image plane, the part of the
+        bending the image cannot tell from along-path motion (at most curvature * l * |d_y| / |d_xz|)."""
+        d = self.needle.direction
+        in_image = float(np.hypot(d[0], d[2]))
+        alias = abs(float(d[1])) / in_image if in_image > 0 else 0.0
+        return self.cfg.progress_drift + self.cfg.max_curvature * self.band(depth, 0.0).longest * alias
+
     def along_path_offset(self, point: np.ndarray, depth: float, lag: float) -> Optional[float]:
         """How far along the axis the observed tip is ahead of the lag model's tip (m), from the
         image's x and z only; None where the image does not see along-path motion."""

@@ -144,6 +144,7 @@ class Supervisor:
         self.workspace = Workspace(config, geometry)
         self._blind_since: Optional[float] = None   # since when the blind-advance budget is spent
         self._blind_logged = False
+        self._stops_reported: set[str] = set()     # named stops already reported (until a reset)
 
     # ------------------------------------------------------------- commands
     def request(self, trigger: Trigger) -> None:
@@ -172,6 +173,8 @@ class Supervisor:
         if new is None:
             return False
         old, self.mode, self._entered = self.mode, new, t
+        if new is Mode.IDLE:
+            self._stops_reported.clear()
         if new is Mode.INSERT:
             self._lost_since = None
         self._emit(Event(t, SOURCE, "MODE_CHANGE", f"{old.value} -> {new.value} ({trigger.value})",
@@ -217,11 +220,12 @@ class Supervisor:
             fired.append(Trigger.NEEDLE_STOPPED)
         elif mode is Mode.SEARCH:
             if (estimate is not None and estimate.status is TrackingStatus.TRACKING
-                    and tip_sigma_max(estimate) <= cfg.max_tip_sigma and self.blind_travel(stages, estimate) <= cfg.blind_advance):
+                    and tip_sigma_max(estimate) <= cfg.max_tip_sigma
+                    and self.blind_travel(stages, estimate) <= cfg.blind_advance / 2.0):   # budget left: no chatter at its edge
                 fired.append(Trigger.REACQUIRED)
             elif t - self._entered > cfg.search_timeout:
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip after searching {cfg.search_timeout:.1f} s; "
-                                 "the needle does not advance again")
+                                 "the needle does not advance again", stages)
                 fired.append(Trigger.SEARCH_TIMEOUT)
         elif (mode is Mode.TARGET_REACHED and cfg.hold_time is not None
               and t - self._entered >= cfg.hold_time):
@@ -305,9 +309,20 @@ class Supervisor:
             elif t - self._blind_since > cfg.search_timeout and not self._blind_logged:
                 self._blind_logged = True
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip accounts for the needle's depth for "
-                                 f"{cfg.search_timeout:.1f} s; the needle does not advance again")
+                                 f"{cfg.search_timeout:.1f} s; the needle does not advance again", stages)
         elif travel <= cfg.blind_advance / 2.0:
             self._blind_since, self._blind_logged = None, False
+
+    def _probe_at_limit(self, stages: StageState) -> str:
+        """Which probe axes stand at a software limit (within the approach tolerance), as text."""
+        limits, tol = self.config.limits, self.cfg.approach_tolerance
+        found = []
+        for axis in ("probe_x", "probe_y", "probe_z"):
+            lim, p = limits.axis(axis), stages.position[axis]
+            for name, bound in (("position_min", lim.position_min), ("position_max", lim.position_max)):
+                if abs(p - bound) <= tol:
+                    found.append(f"{axis} at its limit {name} {bound * 1e3:.1f} mm")
+        return ", ".join(found)
 
     def _unreachable(self, t: float, stages: StageState, estimate: StateEstimate) -> bool:
         """In INSERT: can the probe still follow the tip a little ahead (up to the budget, or the
@@ -317,7 +332,7 @@ class Supervisor:
         ahead = float(np.clip(remaining, 0.0, cfg.blind_advance))
         problem = self.workspace.follow_problem(estimate.tip_position + self.needle.direction * ahead)
         if problem is not None:
-            self._named_stop(t, "TIP_UNREACHABLE", f"the probe can no longer follow the tip: {problem}")
+            self._named_stop(t, "TIP_UNREACHABLE", f"the probe can no longer follow the tip: {problem}", stages)
             return True
         s, limit = stages.position["needle"], self.workspace.depth_limit()
         if s + remaining > limit + cfg.target_tolerance and s >= limit - cfg.blind_advance:
@@ -327,10 +342,13 @@ class Supervisor:
             return True
         return False
 
-    def _named_stop(self, t: float, code: str, message: str) -> None:
-        if any(f.code == code for f in self._faults):
+    def _named_stop(self, t: float, code: str, message: str, stages: Optional[StageState] = None) -> None:
+        if code in self._stops_reported:
             return
-        fault = Fault(t, SOURCE, code, message, reaction="quick stop of every axis")
+        self._stops_reported.add(code)
+        at_limit = self._probe_at_limit(stages) if stages is not None else ""
+        fault = Fault(t, SOURCE, code, message + (f" ({at_limit})" if at_limit else ""),
+                      reaction="quick stop of every axis")
         self._emit(fault)
         self._faults.append(fault)
 

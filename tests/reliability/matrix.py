@@ -48,6 +48,42 @@ duration = {length}
 axis = "{axis}"
 """
 
+# Out-of-plane at 60 degrees, the bevel bending the tip away from the probe stage's reach: the
+# nominal path to the target stays within probe_y's 30 mm (the load check passes), the bent tip
+# does not. The probe follows to its limit, the tip leaves the beam, and a tracker that then
+# reports where the shaft crosses the imaging plane (`tracker_shaft_crossing`) is the false lock.
+FALSE_LOCK = """
+name = "{name}"
+seed = 3
+[world]
+medium = "phantom"
+case = "out_of_plane"
+insertion_angle_deg = 60.0
+curvature = 1.5
+bevel_roll_deg = 180.0
+[insertion]
+speed = 0.005
+target_depth = 0.08
+start_delay = 0.3
+hold = 0.5
+[tracker]
+kind = "{tracker}"
+[clock]
+duration = {duration}
+[drives]
+transport = "{transport}"
+channel = "rel-{name}"
+[output]
+video = false
+{extra}
+[[injections]]
+kind = "{kind}"
+t = {t}
+duration = {length}
+axis = "{axis}"
+"""
+TEMPLATES = {"in_plane": BASE, "false_lock": FALSE_LOCK}
+
 
 @dataclass(frozen=True)
 class Row:
@@ -64,6 +100,9 @@ class Row:
     detection: str = ""       # how it is detected (for the table)
     reaction: str = ""        # the designed reaction (for the table)
     log_fails: bool = False   # the log itself is the victim: the cause is in metrics.json
+    template: str = "in_plane"  # which scenario it runs in (TEMPLATES)
+    trust: bool = False       # a tracker that is confidently wrong: the needle's advance after the last
+                              # truthful observation must stay within the blind-advance budget
 
 
 ROWS = (
@@ -108,10 +147,29 @@ ROWS = (
     Row("tracker output inf", "tracker_inf", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
         detection="estimator: non-finite observation = miss -> LOST -> TRACKING_LOST",
         reaction="needle brakes and holds, probe searches"),
-    Row("tracker output off-image", "tracker_off_image", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
-        detection="estimator chi-square gate rejects -> LOST -> TRACKING_LOST", reaction="needle brakes and holds"),
-    Row("tracker confidently wrong (+80, +40 px)", "tracker_wrong", ("MODE_CHANGE",), length=5.0, final_modes=HOLD_MODES,
-        detection="estimator chi-square gate rejects -> LOST -> TRACKING_LOST", reaction="needle brakes and holds"),
+    Row("tracker output off-image", "tracker_off_image", ("OBSERVATION_IMPLAUSIBLE", "MODE_CHANGE"), length=5.0,
+        final_modes=HOLD_MODES, trust=True,
+        detection="plausibility: outside where the kinematics allow the tip (OFF_PATH) -> LOST -> TRACKING_LOST",
+        reaction="needle brakes and holds"),
+    Row("tracker confidently wrong: a jump (+80, +40 px)", "tracker_wrong", ("OBSERVATION_IMPLAUSIBLE", "MODE_CHANGE"),
+        length=5.0, final_modes=HOLD_MODES, trust=True,
+        detection="plausibility: outside where the kinematics allow the tip (OFF_PATH) -> LOST -> TRACKING_LOST",
+        reaction="needle brakes and holds"),
+    Row("tracker confidently wrong: on the shaft 10 mm behind the tip", "tracker_on_shaft",
+        ("OBSERVATION_IMPLAUSIBLE", "MODE_CHANGE"), length=5.0, final_modes=HOLD_MODES, trust=True,
+        detection="plausibility: behind the shortest cut the tip can have (ON_SHAFT) -> LOST -> TRACKING_LOST",
+        reaction="needle brakes and holds, probe searches"),
+    Row("tracker confidently wrong: stuck on a fixed point", "tracker_fixed_point",
+        ("OBSERVATION_IMPLAUSIBLE", "BLIND_ADVANCE", "MODE_CHANGE"), length=5.0, final_modes=HOLD_MODES, trust=True,
+        detection="progress: the observations stop moving with the needle (NO_PROGRESS), blind-advance budget "
+                  "(1 mm) -> TRACKING_LOST",
+        reaction="needle brakes and holds, probe searches; no re-acquisition on the fixed point"),
+    Row("shaft-crossing false lock (out-of-plane, probe at its limit)", "tracker_shaft_crossing",
+        ("TIP_UNREACHABLE", "TIP_UNCONFIRMED"), length=14.0,
+        duration=16.0, template="false_lock", trust=True, extra="[control.supervisor]\nsearch_timeout = 1.5\n",
+        detection="reachability: the predicted tip needs probe_y beyond its limit (TIP_UNREACHABLE); crossing "
+                  "echoes rejected (OUT_OF_PLANE / NO_PROGRESS); budget spent -> TIP_UNCONFIRMED",
+        reaction="named stop: fault -> quick stop; the needle does not advance again"),
     Row("tip invisible longer than allowed", "tip_invisible", ("SEARCH_TIMEOUT", "MODE_CHANGE"), length=10.0,
         duration=8.0, extra="[control.supervisor]\nsearch_timeout = 1.5\n",
         detection="lost_timeout (0.3 s) -> TRACKING_LOST; search_timeout -> FAULT",
@@ -141,8 +199,9 @@ ROWS = (
 
 def scenario_for(row: Row, t: float = T_FAULT) -> Scenario:
     name = row.kind.replace("_", "-")
-    text = BASE.format(name=name, tracker=row.tracker, duration=row.duration, transport=row.transport,
-                       extra=row.extra, kind=row.kind, t=t, length=row.length, axis=row.axis)
+    text = TEMPLATES[row.template].format(name=name, tracker=row.tracker, duration=row.duration,
+                                          transport=row.transport, extra=row.extra, kind=row.kind, t=t,
+                                          length=row.length, axis=row.axis)
     return loads_toml(text, Scenario, source=f"fault matrix row {row.kind}")
 
 
@@ -161,6 +220,7 @@ class Outcome:
     advance_after_rest: float | None  # m
     series_t: list = field(default_factory=list)
     final_motion: tuple = ()          # m each axis moved over the last 0.1 s of the run (at rest: ~0)
+    blind: "BlindAdvance | None" = None   # the needle's advance after the last truthful observation
 
     @property
     def detection_time(self) -> float | None:
@@ -202,8 +262,61 @@ def run_row(row: Row, out: Path, t_fault: float = T_FAULT) -> Outcome:
     return Outcome(row, out, result.metrics, result.events, t, pos, vel,
                    None if event is None else float(event.t), None if event is None else event.code,
                    stopping, advance, list(run.recorder.series["t"]),
-                   tuple(float(v) for v in np.ptp(np.asarray(cycles["pos"])[-10:], axis=0)))
+                   tuple(float(v) for v in np.ptp(np.asarray(cycles["pos"])[-10:], axis=0)),
+                   blind_advance(run, result.events) if row.trust else None)
 
 
 def log_records(out: Path):
     return list(read_run_log(out / LOG_NAME))
+
+
+# ---------------------------------------------------------------- trust: blind advance after the last good sighting
+TRUST_RADIUS = 2e-3     # m: a confident observation within this of the true tip (in the image), with the tip
+                        # in the beam, tells the truth (the simulated tracker's noise is 1.5 px = 0.45 mm)
+NAMED_STOPS = ("TIP_UNCONFIRMED", "TIP_UNREACHABLE", "TARGET_UNREACHABLE")
+
+
+@dataclass(frozen=True)
+class BlindAdvance:
+    advance: float            # m: the most the true needle stage went forward past its position at the latest truthful sighting
+    last_trusted: float       # s: that sighting (the one before the worst blind stretch)
+    first_wrong: float | None  # s: the first confident observation that was not the tip (None: there was none)
+    stop: object | None       # the first named-stop Fault (or any Fault)
+    held_at: float | None     # s: when the needle was held (TRACKING_LOST) after the first wrong observation
+
+    @property
+    def time_to_stop(self) -> float | None:
+        """s from the last truthful observation before the worst blind stretch to the named stop."""
+        return None if self.stop is None else self.stop.t - self.last_trusted
+
+
+def blind_advance(run: ClosedLoopRun, events) -> BlindAdvance:
+    """From the run's ground truth (which the controller never sees): a confident observation within
+    TRUST_RADIUS of the true tip, with the tip in the beam, tells the truth. For every drive cycle, how
+    far the true needle stage is past where it was at the latest truthful sighting; the largest of
+    these is the run's blind advance."""
+    s = run.recorder.series
+    geometry = run.world.geometry
+    spacing = np.array([geometry.spacing_x, geometry.spacing_z])
+    t = np.asarray(s["t"])
+    box = np.asarray(s["box"], dtype=float)
+    centre = box[:, :2] + box[:, 2:] / 2.0
+    error = np.linalg.norm((centre - np.asarray(s["tip_px"])) * spacing, axis=1)
+    confident = np.asarray(s["confidence"], dtype=float) >= 0.3
+    true = (error <= TRUST_RADIUS) & ~np.asarray(s["absent"], dtype=bool)
+    inserting = np.isin(np.asarray(s["mode"]), ("INSERT", "TRACKING_LOST", "SEARCH"))
+    good_t = t[confident & true]
+    wrong = np.flatnonzero(confident & ~true & inserting)
+    cycles = run.recorder.cycles
+    ct, pos = np.asarray(cycles["t"]), np.asarray(cycles["pos"])[:, 0]
+    latest = np.searchsorted(good_t, ct, side="right") - 1
+    valid = latest >= 0
+    reference = np.interp(good_t[latest[valid]], ct, pos)
+    blind = pos[valid] - reference
+    worst = int(np.argmax(blind))
+    stop = next((e for e in events if type(e).__name__ == "Fault" and e.code in NAMED_STOPS), None) or \
+        next((e for e in events if type(e).__name__ == "Fault"), None)
+    first_wrong = float(t[wrong[0]]) if wrong.size else None
+    held = next((e.t for e in events if e.code == "MODE_CHANGE" and e.data.get("to") == "TRACKING_LOST"
+                 and first_wrong is not None and e.t >= first_wrong), None)
+    return BlindAdvance(float(max(blind[worst], 0.0)), float(good_t[latest[valid][worst]]), first_wrong, stop, held)
