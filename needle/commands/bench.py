@@ -13,6 +13,7 @@ TARGETS = {
     "tracker": ("needle.perception.bench", "tracker frames/s, parameters, time split, scan speed-up"),
     "control": ("needle.control.bench", "estimator, MPC and ruckig update times"),
     "can": ("needle.drivers.bench", "CAN traffic per control cycle and fault-to-stop times"),
+    "igtl": ("needle.drivers.igtl.bench", "OpenIGTLink image client: CPU while PLUS is down, time to resume"),
     "timer": ("needle.scenarios.bench", "wake-up lateness of a bare periodic loop at 30/60/90 Hz (real-time floor)"),
 }
 
