@@ -3,7 +3,12 @@
 speed ratio at the paper's sizes, and forward + backward time of one training batch.
 
 Weights are random (speed does not depend on them). Frames are synthetic 492 x 856 speckle images
-(the paper's frame size); the tip box is 24 x 24 px. torch uses 2 threads (the project's CPU budget).
+(the paper's frame size); the tip box is 24 x 24 px. End to end, the tracker runs with `--threads` CPU
+threads (TrackerConfig.threads: torch intra-op and the numba scan, perception/threads.py) and, in the
+same run and interleaved block by block so that a change of machine load hits all alike, with the other
+count of 1 / 2 threads and with the per-submap SSMX-Corr layout: ratios between them are the figures
+to compare, the absolute frames/s depend on what else the shared machine runs (the load average is
+reported).
 """
 from __future__ import annotations
 
@@ -26,7 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames per end-to-end measurement (default 100 lite / 10 paper; fewer with --quick)")
     parser.add_argument("--train-batch", type=int, default=16, metavar="B",
                         help="batch size of the timed training step (lite; the paper preset uses 2)")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="the tracker's CPU threads, torch and the numba scan (default: TrackerConfig's, 1); "
+                             "the other of 1 / 2 is measured in the same run")
 
 
 class _Stopwatch:
@@ -119,28 +126,44 @@ def _scan_flops(config) -> float:
     CUDA kernels are invisible to torch's FLOP counter."""
     if config.correlation != "ssm":
         return 0.0
-    rows = config.submaps_per_side ** 2 * config.directions
-    return 8.0 * rows * config.inner * config.sequence_length * config.state * config.heads
+    sequences, tokens = config.scan_sequences
+    return 8.0 * sequences * config.inner * tokens * config.state * config.heads
 
 
-def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int, seed: int) -> dict:
+def _interleaved(trackers: dict, stream, frames: int, blocks: int = 5) -> dict[str, np.ndarray]:
+    """End-to-end latencies of each tracker, `frames` each, taken in alternating blocks."""
+    latencies: dict[str, list[float]] = {key: [] for key in trackers}
+    block = max(frames // blocks, 1)
+    while len(latencies[next(iter(trackers))]) < frames:
+        for key, tracker in trackers.items():
+            count = min(block, frames - len(latencies[key]))
+            latencies[key] += [tracker.track(next(stream)[0]).latency for _ in range(count)]
+    return {key: np.array(values) for key, values in latencies.items()}
+
+
+def _speed(latencies: np.ndarray) -> dict:
+    return {"frames_per_s": float(len(latencies) / latencies.sum()),
+            "frames_per_s_at_median_latency": float(1.0 / np.median(latencies)),
+            "latency_ms": {"median": float(np.median(latencies)) * 1e3,
+                           "p90": float(np.percentile(latencies, 90)) * 1e3, "min": float(latencies.min()) * 1e3}}
+
+
+def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int, seed: int,
+                  threads: int) -> dict:
     from needle.perception.model import build_model, preset
+    from needle.perception.threads import OPENMP_PASSIVE, torch_threads_for
     from needle.perception.tracker import Tracker, TrackerConfig
 
     config = preset(name)
     torch.manual_seed(seed)
     model = build_model(config)
-    # threads=None: the bench sets torch's thread count itself around each pass. redetect=False: the
-    # random weights are never confident, and this figure is normal tracking (a re-detection frame costs
-    # up to TrackerConfig.redetect_candidates more forward passes and runs only after low frames).
-    tracker = Tracker(model, TrackerConfig(device=str(device), threads=None, redetect=False))
-    default_threads = TrackerConfig().threads or torch.get_num_threads()
+    tracker = Tracker(model, TrackerConfig(device=str(device), threads=threads))
+    sequences, tokens = config.scan_sequences
     out: dict = {"parameters": sum(p.numel() for p in model.parameters()),
                  "search_px": config.search_size, "template_px": config.template_size,
-                 "heads": config.heads, "C": config.dim, "state": config.state,
-                 "tokens_per_sequence": config.sequence_length,
-                 "sequences_per_head": config.submaps_per_side ** 2 * config.directions}
-    stream = _frames(3 * frames + 3, seed)
+                 "heads": config.heads, "C": config.dim, "state": config.state, "xcorr_scan": config.xcorr_scan,
+                 "tokens_per_sequence": tokens, "sequences_per_head": sequences}
+    stream = _frames(5 * frames + 12, seed)
     image, t = next(stream)
     tracker.init(image, (400.0, 200.0, 24.0, 24.0))
     search = torch.rand(1, config.in_channels, config.search_size, config.search_size, device=device)
@@ -149,24 +172,30 @@ def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int
     if counted is not None:
         out["gflops_per_frame_torch_ops"] = counted / 1e9
     out["gflops_per_frame_scan_analytic"] = _scan_flops(config) / 1e9
-    for _ in range(2):                      # warm-up
-        tracker.track(next(stream)[0])
-    # Pass 1, no hooks: end-to-end Tracker.track (crop + forward + decode) with the tracker's default
-    # torch thread count (TrackerConfig.threads); this is the frames/s figure.
-    with _threads(default_threads):
-        latencies = np.array([tracker.track(next(stream)[0]).latency for _ in range(frames)])
-    out["torch_threads"] = default_threads
-    out["frames_per_s"] = float(len(latencies) / latencies.sum())
-    out["latency_ms"] = {"median": float(np.median(latencies)) * 1e3, "p90": float(np.percentile(latencies, 90)) * 1e3,
-                         "min": float(latencies.min()) * 1e3}
-    out["frames_per_s_at_median_latency"] = float(1.0 / np.median(latencies))
+    # Pass 1, no hooks: end-to-end Tracker.track (crop + forward + decode). The main figure is the
+    # tracker at `threads`; beside it, interleaved, the other thread count and (SSMX-Corr models) the
+    # per-submap layout, built from the same seed.
+    trackers = {"main": tracker}
+    other = 2 if threads == 1 else 1
     if device.type == "cpu":
-        # The same with torch on the bench's thread count (2): a little faster on an idle machine, much
-        # slower when other processes compete for the cores (OpenMP barriers spin).
-        with _threads(torch.get_num_threads() if default_threads == 1 else 1):
-            other = np.array([tracker.track(next(stream)[0]).latency for _ in range(frames)])
-        out[f"torch_{torch.get_num_threads() if default_threads == 1 else 1}_threads"] = {
-            "frames_per_s": float(len(other) / other.sum()), "latency_ms_median": float(np.median(other)) * 1e3}
+        trackers[f"threads_{other}"] = Tracker(model, TrackerConfig(device=str(device), threads=other))
+    if config.correlation == "ssm":
+        torch.manual_seed(seed)
+        per_submap = build_model(preset(name, xcorr_scan="per_submap"))
+        trackers["per_submap"] = Tracker(per_submap, TrackerConfig(device=str(device), threads=threads))
+    for key, each in trackers.items():
+        if each is not tracker:
+            each.init(image, (400.0, 200.0, 24.0, 24.0))
+        for _ in range(2):                  # warm-up
+            each.track(next(stream)[0])
+    latencies = _interleaved(trackers, stream, frames)
+    main = _speed(latencies.pop("main"))
+    out.update(threads=threads, torch_threads=torch_threads_for(threads) if device.type == "cpu" else None,
+               openmp_passive=OPENMP_PASSIVE, **main)
+    for key, values in latencies.items():
+        speed = _speed(values)
+        speed["median_latency_ratio_to_main"] = speed["latency_ms"]["median"] / main["latency_ms"]["median"]
+        out[key] = speed
     # Pass 2, module hooks: where the time goes (hooks add a little overhead; CUDA is synchronised).
     watch = _Stopwatch(device)
     watch.attach("backbone", model.backbone)
@@ -175,8 +204,7 @@ def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int
         if hasattr(head.corr, "scan"):
             watch.attach("scan", head.corr.scan)
     watch.attach("prediction_head", model.predict)
-    with _threads(default_threads):
-        split_latency = [tracker.track(image).latency for image, _ in stream]
+    split_latency = [tracker.track(next(stream)[0]).latency for _ in range(frames)]
     watch.detach()
     n = len(split_latency)
     split = {key: value / n * 1e3 for key, value in watch.totals.items()}
@@ -227,23 +255,27 @@ def _threads(count: int):
 
 
 def run(args: argparse.Namespace) -> dict:
+    from needle.perception.tracker import TrackerConfig
+
     quick = bool(getattr(args, "quick", False))
     names = ("lite", "paper") if getattr(args, "preset", "all") == "all" else (args.preset,)
     frames_arg = getattr(args, "frames", None)
     train_batch = getattr(args, "train_batch", 16)
     seed = getattr(args, "seed", 0)
+    threads = getattr(args, "threads", None) or TrackerConfig().threads
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
-    figures: dict = {"threads": getattr(args, "threads", 2),
+    figures: dict = {"threads": threads,
                      # the machine is shared: the load average says how much other work competed
                      "load_average_1min_start": os.getloadavg()[0]}
-    with _threads(figures["threads"]):
+    # the scan ratio and the training step run with torch on `threads` threads as well
+    with _threads(threads):
         for device in devices:
             per_device: dict = {}
             for name in names:
                 frames = frames_arg or ((20 if name == "lite" else 3) if quick else (100 if name == "lite" else 10))
                 if device.type == "cuda" and frames_arg is None:
                     frames *= 5
-                per_device[name] = _bench_preset(name, device, frames, 0 if quick else train_batch, seed)
+                per_device[name] = _bench_preset(name, device, frames, 0 if quick else train_batch, seed, threads)
             per_device["scan_paper_sizes"] = _scan_ratio(device, 2 if quick else 6)
             figures[device.type] = per_device
     figures["load_average_1min_end"] = os.getloadavg()[0]

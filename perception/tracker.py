@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import math
 import time
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -49,6 +48,7 @@ from needle.errors import UserError
 from needle.perception import redetect
 from needle.perception.calibration import IDENTITY, Calibration
 from needle.perception.model import MambaXCTrack, MotionQueue
+from needle.perception.threads import cpu_threads
 from needle.perception.types import NeedleAxis, TipObservation
 
 
@@ -65,11 +65,9 @@ class TrackerConfig(StrictModel):
     min_search_px: float = Field(64.0, gt=0)
     max_search_px: float = Field(1024.0, gt=0)
     device: str = "auto"                          # "auto": CUDA when present, else CPU (DESIGN.md §7)
-    # torch intra-op threads during the tracker's own forward passes (restored afterwards; None = leave
-    # torch's setting). 1 by default: on the shared 2-core machine, 2 OpenMP threads collapse when other
-    # work competes for the cores (lite: ~4 frames/s vs ~43 frames/s at load average 4, measured by
-    # `needle bench tracker`), and the closed loop runs estimator, MPC and simulator beside the tracker.
-    # The numba scan keeps its own 2 worker threads either way.
+    # CPU threads of the tracker's own forward passes, torch intra-op and the numba scan together
+    # (perception/threads.py; restored afterwards; None = leave both as they are). 1 by default: the
+    # closed loop runs estimator, MPC and simulator beside the tracker on a 2-core machine.
     threads: Optional[int] = Field(1, ge=1)
     # A frame is "low" below this CALIBRATED confidence: the estimated probability that the tip is within
     # the checkpoint calibration's correctness radius (1 mm). A checkpoint without calibration compares
@@ -202,18 +200,8 @@ class Tracker:
     def uses_motion(self) -> bool:
         return uses_motion(self.model_config)
 
-    @contextmanager
     def _torch_threads(self):
-        wanted = self.config.threads
-        previous = torch.get_num_threads()
-        if wanted is None or wanted == previous:
-            yield
-            return
-        torch.set_num_threads(wanted)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(previous)
+        return cpu_threads(self.config.threads, scan=self.device.type == "cpu")
 
     @property
     def box(self):
