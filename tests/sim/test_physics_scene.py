@@ -74,12 +74,13 @@ def test_an_occlusion_hides_the_tip():
     assert visible - hidden > 30.0
 
 
-@pytest.mark.parametrize("index", [1, 12], ids=["linear-or-convex", "another"])
+@pytest.mark.parametrize("index", [1, 6], ids=["linear", "convex"])
 def test_hard_test_plans_render_with_the_exporters_factory(index):
     from needle.drivers.sim.dataset_export import hard_test_preset, make_renderer
     from needle.drivers.sim.sequences import frames, plan
 
     sequence = plan(hard_test_preset(0).setups[index])
+    assert sequence.world.image.probe.kind == ("linear" if index == 1 else "convex")
     for world, _ in frames(sequence, 1):
         renderer = make_renderer("physics", sequence, world)
         image = renderer.render(world.snapshot())

@@ -89,7 +89,7 @@ def own_widths(kind: str, depth: float, f_number: float, reference: dict) -> dic
     params = ScannerParams(centre_frequency=fc, fractional_bandwidth=bandwidth, pitch=pitch, receive_f_number=0.31,
                            transmit_angles_deg=(0.0,), acceptance_deg=acceptance, receive_apodisation="rect")
     array = TransducerArray.for_scan(scan, params)
-    synth = RFSynthesizer(array, 2.5 * (depth + 0.01) / array.c)
+    synth = RFSynthesizer(array, 2.5 * (depth + 0.01) / array.c, aperture_margin=_HALF_X)
     x, z = np.array([0.0]), np.array([depth])
     transmit = array.transmits[0]
     data = synth.synthesise(x, z, np.ones(1), transmit.delay(x, z))

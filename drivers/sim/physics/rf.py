@@ -23,7 +23,7 @@ from needle.drivers.sim.physics.arrays import TransducerArray
 
 FINE_SAMPLES_PER_PERIOD = 16
 IQ_SAMPLES_PER_PERIOD = 4
-APERTURE_MARGIN = 3e-3   # m
+APERTURE_MARGIN = 1.5e-3   # m: 2.5 lateral widths (linear), one (convex); the Hann weights there are < 4 %
 
 
 @dataclass(frozen=True)
@@ -60,13 +60,13 @@ def _deposit(px, pz, amp, tau_tx, first, last, ex, ez, enx, enz, cos_acc, inv_c,
                 d2 = dx * dx + dz * dz
                 if along * along < cos2 * d2:
                     continue                  # beyond the element's acceptance angle
-                d = math.sqrt(d2)
-                s = (t + d * inv_c) * fs
+                inv_d = 1.0 / math.sqrt(d2)
+                s = (t + d2 * inv_d * inv_c) * fs
                 k = int(s)
                 if k < 0 or k + 1 >= n_s:
                     continue
                 f = s - k
-                w = a * along / d             # obliquity: cos of the arrival angle
+                w = a * along * inv_d         # obliquity: cos of the arrival angle
                 out[e, k] += w * (1.0 - f)
                 out[e, k + 1] += w * f
 
@@ -74,8 +74,9 @@ def _deposit(px, pz, amp, tau_tx, first, last, ex, ez, enx, enz, cos_acc, inv_c,
 class RFSynthesizer:
     """Channel data of one array for echoes arriving up to `max_time` after the first element fires."""
 
-    def __init__(self, array: TransducerArray, max_time: float):
+    def __init__(self, array: TransducerArray, max_time: float, aperture_margin: float = APERTURE_MARGIN):
         self.array = array
+        self.aperture_margin = float(aperture_margin)
         fc = array.params.centre_frequency
         self.fs_fine = FINE_SAMPLES_PER_PERIOD * fc
         decimation = FINE_SAMPLES_PER_PERIOD // IQ_SAMPLES_PER_PERIOD
@@ -101,14 +102,14 @@ class RFSynthesizer:
         """(elements, fine samples) float32: the un-filtered echo impulses of the points on every element.
 
         A (point, element) pair is synthesised when the element lies within the receive aperture of
-        pixels up to `APERTURE_MARGIN` from the point (the beamformer never sums it for pixels
+        pixels up to `aperture_margin` from the point (the beamformer never sums it for pixels
         nearer the point) and within the element's acceptance angle; what is left out would only
         reach pixels further away, below the far sidelobes."""
         out = np.zeros((self.array.element_count, self.fine_length), np.float32)
         if len(x):
             array = self.array
             foot, rng = array.foot_and_range(x, z)
-            reach = array.half_aperture(rng) + APERTURE_MARGIN
+            reach = array.half_aperture(rng) + self.aperture_margin
             order = np.argsort(rng)           # nearby delays in turn: the trace writes stay in cache
             index = (np.stack([foot - reach, foot + reach]) + array.half_span) / array.pitch - 0.5
             first = np.clip(np.ceil(index[0]), 0, array.element_count).astype(np.int32)[order]

@@ -146,8 +146,9 @@ class TissueScatterers:
         self._structures = None
 
     def _tile(self, key: tuple[int, int, int]) -> tuple[np.ndarray, ...]:
-        found = self._cache.get(key)
+        found = self._cache.pop(key, None)
         if found is not None:
+            self._cache[key] = found           # most recently used last
             return found
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x7155, key[0] & 0xFFFFFFFF,
                                                             key[1] & 0xFFFFFFFF, key[2] & 0xFFFFFFFF]))
@@ -167,9 +168,7 @@ class TissueScatterers:
         amplitude *= np.power(10.0, level / 20.0)
         amplitude[z < 0] = 0.0             # coupling gel above the surface: no scatterers
         keep = amplitude != 0
-        found = (x[keep], y[keep], z[keep], amplitude[keep])
-        if len(self._cache) > 6000:
-            self._cache.clear()
+        found = tuple(v[keep].astype(np.float32) for v in (x, y, z, amplitude))
         self._cache[key] = found
         return found
 
@@ -186,7 +185,13 @@ class TissueScatterers:
         first[2] = max(first[2], 0)
         parts = [self._tile((i, j, k)) for i in range(first[0], last[0] + 1)
                  for j in range(first[1], last[1] + 1) for k in range(first[2], last[2] + 1)]
-        return tuple(np.concatenate([p[n] for p in parts]) for n in range(4))
+        # keep about three frames' worth of tiles: the oldest made go first (a probe sweeping in
+        # elevation leaves its old slabs behind)
+        excess = len(self._cache) - 3 * len(parts)
+        if excess > 0:
+            for stale in list(self._cache)[:excess]:
+                del self._cache[stale]
+        return tuple(np.concatenate([p[n] for p in parts]).astype(np.float64) for n in range(4))
 
 
 def polyline_at(points: np.ndarray, arc: np.ndarray) -> np.ndarray:
