@@ -10,7 +10,7 @@ Domain-randomised imaging at the same 492 x 856 display: `randomised-linear/...`
 `randomised-convex/...` render hard-test sequences (drawn speckle grain and display settings,
 tissue-fixed distractors, probe sway; convex adds the polar beam grid and scan conversion), each
 with `vs_fixed_imaging`: its frames/s over the un-randomised renderer's on the same medium and case,
-measured in the same run.
+measured in the same run (the variants' timing rounds interleaved, so they share the machine's load).
 """
 from __future__ import annotations
 
@@ -62,44 +62,46 @@ def run(args: argparse.Namespace) -> dict:
     count = args.frames or (40 if getattr(args, "quick", False) else 300)
     seed = getattr(args, "seed", 0)
     figures: dict = {}
-    cases = [(m, c) for m in ("phantom", "tissue") for c in ("in_plane_moving", "out_of_plane")]
-    runs = [("", m, c) for m, c in cases] + [(f"randomised-{kind}/", m, c) for kind in ("linear", "convex")
-                                             for m, c in cases]
-    for prefix, medium, case in runs:
-        sequence = plan(SequenceSetup(medium=medium, case=case, angle_deg=30.0, speed=1e-3,
-                                      seed=seed, occlusions=((1.0, 2.0),)))
-        if prefix:
-            sequence = _randomised(sequence, prefix.split("-")[1].rstrip("/"))
-        geometry = sequence.world.image.geometry()
-        started = time.perf_counter()
-        renderer = Renderer(geometry, sequence.medium, seed=sequence.render_seed, probe=sequence.world.image.probe)
-        precompute = time.perf_counter() - started
-        scenes = []
-        started = time.perf_counter()
-        for world, _ in frames(sequence, count):
-            world.ground_truth()
-            scenes.append(world.snapshot())
-        physics = (time.perf_counter() - started) / count
-        for scene in scenes[:5]:
-            renderer.render(scene)  # warm-up
-        best = math.inf
-        for _ in range(3):  # best of three: the machine is shared
+    variants = ("", "randomised-linear/", "randomised-convex/")
+    for medium, case in [(m, c) for m in ("phantom", "tissue") for c in ("in_plane_moving", "out_of_plane")]:
+        fixed = plan(SequenceSetup(medium=medium, case=case, angle_deg=30.0, speed=1e-3,
+                                   seed=seed, occlusions=((1.0, 2.0),)))
+        prepared = {}
+        for prefix in variants:
+            sequence = _randomised(fixed, prefix.split("-")[1].rstrip("/")) if prefix else fixed
+            geometry = sequence.world.image.geometry()
             started = time.perf_counter()
-            for scene in scenes:
-                renderer.render(scene)
-            best = min(best, (time.perf_counter() - started) / count)
-        figures[f"{prefix}{medium}/{case}"] = {
-            "image": f"{geometry.height_px}x{geometry.width_px}",
-            "render_fps": 1.0 / best,
-            "render_ms": best * 1e3,
-            "frame_fps_with_physics": 1.0 / (best + physics),
-            "physics_ms": physics * 1e3,
-            "texture_precompute_s": precompute,
-            "frames": count,
-        }
-        if prefix:
-            figures[f"{prefix}{medium}/{case}"]["vs_fixed_imaging"] = \
-                (1.0 / best) / figures[f"{medium}/{case}"]["render_fps"]
+            renderer = Renderer(geometry, sequence.medium, seed=sequence.render_seed,
+                                probe=sequence.world.image.probe)
+            precompute = time.perf_counter() - started
+            scenes = []
+            started = time.perf_counter()
+            for world, _ in frames(sequence, count):
+                world.ground_truth()
+                scenes.append(world.snapshot())
+            physics = (time.perf_counter() - started) / count
+            for scene in scenes[:5]:
+                renderer.render(scene)  # warm-up
+            prepared[prefix] = (renderer, scenes, physics, precompute, geometry)
+        best = dict.fromkeys(variants, math.inf)
+        for _ in range(3):  # best of three, the variants interleaved: the machine is shared
+            for prefix, (renderer, scenes, *_) in prepared.items():
+                started = time.perf_counter()
+                for scene in scenes:
+                    renderer.render(scene)
+                best[prefix] = min(best[prefix], (time.perf_counter() - started) / count)
+        for prefix, (renderer, scenes, physics, precompute, geometry) in prepared.items():
+            figures[f"{prefix}{medium}/{case}"] = {
+                "image": f"{geometry.height_px}x{geometry.width_px}",
+                "render_fps": 1.0 / best[prefix],
+                "render_ms": best[prefix] * 1e3,
+                "frame_fps_with_physics": 1.0 / (best[prefix] + physics),
+                "physics_ms": physics * 1e3,
+                "texture_precompute_s": precompute,
+                "frames": count,
+            }
+            if prefix:
+                figures[f"{prefix}{medium}/{case}"]["vs_fixed_imaging"] = best[""] / best[prefix]
     rng = np.random.default_rng(seed)
     naive_count = max(5, count // 10)
     started = time.perf_counter()

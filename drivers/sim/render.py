@@ -85,13 +85,13 @@ class Renderer:
         cols = scipy.fft.next_fast_len(max(self.texture_cols, g.width_px + 64))
         self.layout = TextureLayout(rows=rows, cols=cols, x0=-cols * g.spacing_x / 2.0, z0=-top)
         if not scan.linear:
-            # the tissue is first shifted into a display-sized Cartesian window (one sub-pixel
-            # warpAffine, as for a linear probe), then resampled onto the polar beam grid with fixed
-            # maps; the 8-bit result is scan-converted back with fixed maps
+            # texture coordinates of every beam-grid sample for a probe at the tissue origin: a frame
+            # adds its probe offset and samples the tissue onto the polar grid with one remap; the
+            # 8-bit result is scan-converted with fixed maps (float maps: faster here than OpenCV's
+            # fixed-point ones; remap reads pixel index = continuous coordinate - 0.5)
             x, z = scan.grid_centres_probe()
-            u, v = scan.pixel_coordinates(x, z)
-            # (float maps: faster here than OpenCV's fixed-point ones)
-            self._grid_from_window = ((u - 0.5).astype(np.float32), (v - 0.5).astype(np.float32))
+            self._grid_tex_col = ((x - self.layout.x0) / g.spacing_x - 0.5).astype(np.float32)
+            self._grid_tex_row = ((z - self.layout.z0) / g.spacing_z - 0.5).astype(np.float32)
             self._display_maps = scan.display_maps()
         echo = self._echogenicity(rng)
         slabs = [self._speckle_slab(rng) for _ in range(self.slab_count)]
@@ -231,12 +231,14 @@ class Renderer:
         # tissue-frame offset of the probe, in texture pixels
         dx, dz = (probe.x - ox) / g.spacing_x, (probe.z - oz) / g.spacing_z
         cols = self.grid_shape[1]
-        shift = np.float32([[1.0, 0.0, dx - lay.x0 / g.spacing_x - g.width_px / 2.0],
-                            [0.0, 1.0, dz + (self.scan.z_top - lay.z0) / g.spacing_z]])
-        power = cv2.warpAffine(tissue, shift, (g.width_px, g.height_px),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
-        if not self.scan.linear:
-            power = cv2.remap(power, *self._grid_from_window, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if self.scan.linear:
+            shift = np.float32([[1.0, 0.0, dx - lay.x0 / g.spacing_x - g.width_px / 2.0],
+                                [0.0, 1.0, dz - lay.z0 / g.spacing_z]])
+            power = cv2.warpAffine(tissue, shift, (g.width_px, g.height_px),
+                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
+        else:
+            power = cv2.remap(tissue, cv2.add(self._grid_tex_col, dx), cv2.add(self._grid_tex_row, dz),
+                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         structures = _StructureLayer(self, scene)
         structures.apply_to_tissue(power)
         needle = _NeedleLayer(self, scene)
