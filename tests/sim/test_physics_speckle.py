@@ -7,7 +7,7 @@ import pytest
 
 from needle.drivers.sim.media import preset
 from needle.drivers.sim.physics.arrays import ScannerParams
-from needle.drivers.sim.physics.calibration import fwhm
+from needle.drivers.sim.physics.calibration import point_field, psf_grain, speckle_grain
 from needle.drivers.sim.physics.renderer import PhysicsRenderer
 from needle.drivers.sim.scan import ProbeGeometry
 from needle.drivers.sim.world import ImageConfig, World, WorldConfig
@@ -25,17 +25,14 @@ def tissue_only_world(image=LINEAR, seed=5):
 
 
 def renderer(world, seed=0, **scanner):
+    scanner = {"receive_f_number": 1.5, **scanner}
+    # a beam grid twice as dense as the display needs, so the grain's width is well sampled
     return PhysicsRenderer.for_world(world, seed=seed, medium=PHANTOM, scanner=ScannerParams(**scanner),
-                                     scatterers_per_cell=8.0)
+                                     scatterers_per_cell=8.0, oversample=2.0)
 
 
 def grain(power: np.ndarray, rows: slice) -> tuple[float, float]:
-    """(axial, lateral) full width at half maximum of the intensity autocovariance, in grid samples."""
-    block = power[rows] - power[rows].mean()
-    spectrum = np.abs(np.fft.fft2(block)) ** 2
-    auto = np.fft.fftshift(np.real(np.fft.ifft2(spectrum)))
-    centre = np.unravel_index(np.argmax(auto), auto.shape)
-    return fwhm(auto[:, centre[1]], 1.0), fwhm(auto[centre[0], :], 1.0)
+    return speckle_grain(power[rows])
 
 
 @pytest.fixture(scope="module")
@@ -45,30 +42,35 @@ def speckle():
     return world, r, r.power(world.snapshot())
 
 
-def test_speckle_grain_matches_the_point_spread_function(speckle):
-    world, r, power = speckle
+def grain_and_expected(r, world):
+    """Speckle grain (axial, lateral, m) of a tissue-only frame and the grain the system's PSF implies."""
+    power = r.power(world.snapshot())
     rows = slice(len(r.grid.ranges) // 4, len(r.grid.ranges) - 5)
+    range_step, foot_step = r.grid.ranges[1] - r.grid.ranges[0], r.grid.feet[1] - r.grid.feet[0]
     axial, lateral = grain(power, rows)
-    range_step = r.grid.ranges[1] - r.grid.ranges[0]
-    foot_step = r.grid.feet[1] - r.grid.feet[0]
-    # fully developed speckle: intensity autocovariance = |autocorrelation of the PSF|^2, whose width is
-    # the PSF's -6 dB width for a Gaussian pulse (axial) and 0.93 of it for the Hann aperture (lateral)
-    assert axial * range_step == pytest.approx(np.median(r.response.axial_fwhm), rel=0.2)
-    assert lateral * foot_step == pytest.approx(0.93 * np.median(r.response.lateral_fwhm[3:]), rel=0.2)
+    middle = float(r.grid.ranges[len(r.grid.ranges) * 5 // 8])
+    psf_axial, psf_lateral = psf_grain(point_field(r.synth, r.grid, 0.0, middle))
+    return (axial * range_step, lateral * foot_step), (psf_axial * range_step, psf_lateral * foot_step)
+
+
+def test_speckle_grain_matches_the_point_spread_function(speckle):
+    world, r, _ = speckle
+    (axial, lateral), (expected_axial, expected_lateral) = grain_and_expected(r, world)
+    # fully developed speckle: intensity autocovariance = |autocorrelation of the PSF|^2
+    assert axial == pytest.approx(expected_axial, rel=0.1)
+    assert lateral == pytest.approx(expected_lateral, rel=0.1)
+    # and that is about the PSF's own -6 dB widths (Gaussian pulse axially, Hann aperture laterally)
+    assert axial == pytest.approx(np.median(r.response.axial_fwhm), rel=0.15)
+    assert lateral == pytest.approx(np.median(r.response.lateral_fwhm), rel=0.15)
 
 
 def test_speckle_grain_follows_the_drawn_aperture_and_bandwidth(speckle):
-    world, base, power = speckle
-    rows = slice(len(base.grid.ranges) // 4, len(base.grid.ranges) - 5)
-    axial0, lateral0 = grain(power, rows)
-    coarse = renderer(world, receive_f_number=3.0, fractional_bandwidth=0.35)
-    axial1, lateral1 = grain(coarse.power(world.snapshot()), rows)
-    # convert to metres with each grid's own sampling
-    def metres(r, a, l):
-        return a * (r.grid.ranges[1] - r.grid.ranges[0]), l * (r.grid.feet[1] - r.grid.feet[0])
-    (a0, l0), (a1, l1) = metres(base, axial0, lateral0), metres(coarse, axial1, lateral1)
-    assert a1 / a0 == pytest.approx(0.65 / 0.35, rel=0.25)
-    assert l1 / l0 == pytest.approx(2.0, rel=0.25)
+    world, base, _ = speckle
+    (a0, l0), _ = grain_and_expected(base, world)
+    coarse = renderer(world, receive_f_number=3.0, fractional_bandwidth=0.35)   # from F 1.5, B 0.65
+    (a1, l1), (expected_a1, expected_l1) = grain_and_expected(coarse, world)
+    assert a1 == pytest.approx(expected_a1, rel=0.1) and l1 == pytest.approx(expected_l1, rel=0.1)
+    assert a1 / a0 > 1.5 and l1 / l0 > 1.4     # coarser pulse and aperture, coarser speckle
 
 
 def correlation(a, b):

@@ -48,6 +48,53 @@ def fwhm(profile: np.ndarray, step: float) -> float:
     return float((hi - lo) * step)
 
 
+def _autocorrelation(block: np.ndarray) -> np.ndarray:
+    """Linear (zero-padded) 2-D autocorrelation, per lag divided by the number of overlapping
+    samples, centred at (rows, cols)."""
+    rows, cols = block.shape
+    shape = (2 * rows, 2 * cols)
+    auto = np.fft.ifft2(np.abs(np.fft.fft2(block, shape)) ** 2)
+    ones = np.real(np.fft.ifft2(np.abs(np.fft.fft2(np.ones(block.shape), shape)) ** 2))
+    return np.fft.fftshift(auto / np.maximum(ones, 1.0))
+
+
+def _widths_at_centre(surface: np.ndarray) -> tuple[float, float]:
+    rows, cols = surface.shape[0] // 2, surface.shape[1] // 2
+    return fwhm(surface[:, cols], 1.0), fwhm(surface[rows, :], 1.0)
+
+
+def speckle_grain(power: np.ndarray) -> tuple[float, float]:
+    """(axial, lateral) full width at half maximum of the intensity autocovariance of a (ranges,
+    lines) power block, in grid samples."""
+    return _widths_at_centre(np.real(_autocorrelation(power - power.mean())))
+
+
+def psf_grain(field: np.ndarray) -> tuple[float, float]:
+    """The speckle grain a point-spread function implies, in grid samples: for fully developed
+    speckle the intensity autocovariance is |autocorrelation of the complex PSF|^2 (over the whole
+    image plane: the plane-wave PSF is not separable in depth and width)."""
+    rows, cols = field.shape
+    auto = np.fft.ifft2(np.abs(np.fft.fft2(field, (2 * rows, 2 * cols))) ** 2)
+    return _widths_at_centre(np.abs(np.fft.fftshift(auto)) ** 2)
+
+
+def point_field(synth: RFSynthesizer, grid: BeamGrid, foot: float, rng: float, half_lines: int = 24,
+                half_samples: int = 40) -> np.ndarray:
+    """Complex beamformed field (ranges, lines) of a unit point on the beam grid's own sampling,
+    centred on the point (all transmits summed)."""
+    array = grid.array
+    step_f, step_r = grid.feet[1] - grid.feet[0], grid.ranges[1] - grid.ranges[0]
+    feet = foot + np.arange(-half_lines, half_lines + 1) * step_f
+    ranges = rng + np.arange(-half_samples, half_samples + 1) * step_r
+    x, z = array.beam_point(np.array([foot]), np.array([rng]))
+    former = Beamformer(BeamGrid(array, feet, ranges))
+    summed = None
+    for transmit in array.transmits:
+        data = synth.synthesise(x, z, np.ones(1), transmit.delay(x, z))
+        summed = former.accumulate(data, transmit, summed)
+    return (summed[0] + 1j * summed[1]).T
+
+
 def measure_point_response(synth: RFSynthesizer, grid: BeamGrid, count: int = 10) -> PointResponse:
     array = grid.array
     r_max = float(grid.ranges[-1])

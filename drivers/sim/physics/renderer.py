@@ -47,11 +47,11 @@ class PhysicsRenderer:
 
     def __init__(self, scan: ScanGeometry, medium: MediumParams, seed: int = 0, beam_half_width: float = 1.5e-3,
                  scanner: ScannerParams | None = None, scatterers_per_cell: float | None = None,
-                 geometry: ImageGeometry | None = None):
+                 geometry: ImageGeometry | None = None, oversample: float = 1.0):
         self.scan, self.medium, self.seed = scan, medium, int(seed)
         self.geometry = geometry or ImageGeometry(scan.width_px, scan.height_px, scan.spacing_x, scan.spacing_z)
         self.array = array = TransducerArray.for_scan(scan, scanner)
-        self.grid = grid = self._beam_grid(array, scan.range_max)
+        self.grid = grid = self._beam_grid(array, scan.range_max, oversample)
         x, z = grid.points()
         max_time = max(float(t.delay(x, z).max()) for t in array.transmits) \
             + (grid.ranges[-1] + _MARGIN) / array.cos_acceptance / array.c + 6.0 * array.pulse.sigma_t
@@ -88,17 +88,20 @@ class PhysicsRenderer:
         self._box_p = (float(np.min(x)) - _MARGIN, float(np.max(x)) + _MARGIN, min(0.0, float(np.min(z))), z_deepest)
 
     @staticmethod
-    def _beam_grid(array: TransducerArray, range_max: float) -> BeamGrid:
+    def _beam_grid(array: TransducerArray, range_max: float, oversample: float = 1.0) -> BeamGrid:
         """Samples every half axial width; lines every half lateral width (-6 dB, Hann receive
-        aperture: lambda * range / half-aperture) at the range where that is tightest."""
-        range_step = array.pulse.axial_fwhm(array.c) / 2.0
+        aperture: lambda * range / half-aperture) at the range where that is tightest; `oversample`
+        times denser (for measuring the speckle, not needed for display)."""
+        if not oversample >= 1.0:
+            raise ValueError(f"oversample {oversample}: must be >= 1")
+        range_step = array.pulse.axial_fwhm(array.c) / 2.0 / oversample
         ranges = np.arange(0.0, range_max + 2.0 * range_step, range_step)
         r = np.linspace(max(0.1 * range_max, 3e-3), range_max, 64)
         lateral = array.wavelength * r / array.half_aperture(r)
         if array.linear:
-            step = float(np.min(lateral)) / 2.0
+            step = float(np.min(lateral)) / 2.0 / oversample
         else:
-            step = array.radius * float(np.min(lateral / (2.0 * (array.radius + r))))
+            step = array.radius * float(np.min(lateral / (2.0 * (array.radius + r)))) / oversample
         count = int(math.ceil(2.0 * array.half_span / step)) + 1
         feet = np.linspace(-array.half_span, array.half_span, count)
         return BeamGrid(array, feet, ranges)
