@@ -5,7 +5,8 @@ Runs: the physics scanner's own displays (presets.py: a 38 mm linear array at 0.
 convex array at 0.30 mm/px), tissue, in-plane with the probe following the tip (the scatterers
 change every frame); and hard-test plans with drawn (randomised) imaging, one linear and one convex,
 as `needle synth --renderer physics --preset hard-test` renders them. Per run: frames/s of `render`
-with every numba thread and with one (per core), the fast renderer's frames/s on the same scenes,
+with every numba thread and with one (per core, also as CPU seconds per frame, steadier on a shared
+machine), the fast renderer's frames/s on the same scenes,
 the ratio, the one-off construction time (array, calibration, noise response) and the scatterer count;
 for the two physics displays also the speckle grain (intensity autocovariance FWHM over the middle
 half of the depth) next to the measured PSF.
@@ -78,7 +79,9 @@ def run(args: argparse.Namespace) -> dict:
         physics_fps = _fps(physics.render, scenes, 1)
         numba.set_num_threads(1)
         try:
+            cpu_started = time.process_time()
             per_core = _fps(physics.render, scenes, 1)
+            cpu_per_frame = (time.process_time() - cpu_started) / len(scenes)
         finally:
             numba.set_num_threads(threads)
         fast_fps = _fps(fast.render, scenes, 3)
@@ -93,6 +96,8 @@ def run(args: argparse.Namespace) -> dict:
             "scatterers_per_frame": int(np.mean([len(physics.scatterers(s).x) for s in scenes[:2]])),
             "physics_fps": physics_fps,
             "physics_fps_one_thread": per_core,
+            # CPU seconds per frame on one thread: what one core's share costs on a shared machine
+            "physics_cpu_s_per_frame": cpu_per_frame,
             "fast_fps": fast_fps,
             "physics_over_fast": physics_fps / fast_fps,
             "construction_s": construction,

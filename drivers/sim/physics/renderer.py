@@ -133,7 +133,13 @@ class PhysicsRenderer:
         tx, ty, tz, ta = self.tissue.in_box(lo, hi, scene.structures)
         x, y, z = tx + to_probe[0], ty + to_probe[1], tz + to_probe[2]
         keep = (np.abs(y) <= ELEVATION_CUT * half_width) & (x >= x0) & (x <= x1) & (z >= z0) & (z <= z1)
-        tissue = Points(x[keep], z[keep], ta[keep] * elevation_amplitude(y[keep], half_width), y[keep])
+        x, y, z, ta = x[keep], y[keep], z[keep], ta[keep]
+        if not self.array.linear:      # only what the fan sees (the box also holds its upper corners)
+            foot, rng = self.array.foot_and_range(x, z)
+            keep = (np.abs(foot) <= self.array.half_span + _MARGIN) & (rng >= -_MARGIN) \
+                & (rng <= self.grid.ranges[-1] + _MARGIN)
+            x, y, z, ta = x[keep], y[keep], z[keep], ta[keep]
+        tissue = Points(x, z, ta * elevation_amplitude(y, half_width), y)
         shadows = BeamShadows(self.grid.feet[0] - _MARGIN, self.grid.feet[-1] + _MARGIN,
                               (self.grid.feet[1] - self.grid.feet[0]) / 4.0)
         parts = [tissue, self._structure_points(scene, to_probe, shadows), self._needle(scene, shadows)]
