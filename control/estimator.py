@@ -98,6 +98,7 @@ class _FilterState:
     confirmed_depth: Optional[float] = None  # needle depth the last confirmed observation accounts for, m
 
 
+NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
 OFFSET_SMOOTHING = 0.2      # weight of a new observation in the smoothed along-path offset
 REFERENCE_TRAVEL = 3e-3     # m of needle travel over which the track's reference offset follows the smoothed one
 
@@ -295,8 +296,9 @@ class TipEstimator:
         state = self._step(state, obs.t_acquired)
         if state.confirmed and obs.t_acquired - state.last_accept > self.cfg.lost_after_silence:
             state = replace(state, confirmed=False, streak=0, candidate=None)
+        # a coasting or lost tracker's box is its own extrapolation, not a sighting
         if not (obs.confidence >= self.cfg.min_confidence and np.isfinite(obs.confidence)
-                and np.isfinite(obs.tip).all()):
+                and np.isfinite(obs.tip).all()) or getattr(obs, "status", "tracking") in NOT_SIGHTINGS:
             state = replace(state, misses=state.misses + 1)
             return self._widen_if_lost(state, obs.t_acquired), float("nan"), Outcome.MISS
         pose = self.imaging.probe_pose(*(self.encoders.at(a, obs.t_acquired)[0]

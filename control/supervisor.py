@@ -269,6 +269,8 @@ class Supervisor:
         home = np.asarray(self.config.probe.home)
         tip = estimate.tip_position
         goal = {"probe_x": tip[0] - home[0], "probe_y": tip[1] - home[1], "probe_z": cfg.probe_contact_z - home[2]}
+        if self.config.mpc.weights.lateral == 0.0:
+            del goal["probe_x"]      # a probe that does not follow laterally (static case) stays where it is
         return all(abs(stages.position[a] - goal[a]) <= cfg.approach_tolerance for a in goal)
 
     def _needle_must_stop(self, t: float, estimate: StateEstimate, stages: StageState) -> bool:

@@ -41,8 +41,10 @@ def scenario_file(tmp_path, tracker="simulated", transport="direct", extra=""):
 
 
 def run(tmp_path, path, name="run", *flags):
+    """A run to its end: exit 0 when it reaches the target; 1 (and the reason in metrics.json) when a
+    --duration cut stops it first."""
     out = tmp_path / name
-    assert main(["run", str(path), "--out", str(out), "--json", *flags]) == 0
+    assert main(["run", str(path), "--out", str(out), "--json", *flags]) == (1 if "--duration" in flags else 0)
     return out, json.loads((out / "metrics.json").read_text())
 
 
