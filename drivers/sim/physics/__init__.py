@@ -16,4 +16,10 @@ precomputed speckle textures.
   renderer.py      `PhysicsRenderer`: the class `needle synth --renderer physics` uses
   presets.py       the physics scanner's default display geometries (linear, convex)
   bench.py         frames/s against the fast renderer in the same run; PSF figures
+  reference.py     the PSF against pymust (SIMUS), an optional reference (pip install .[reference])
+
+Use: `needle synth --renderer physics --preset hard-test` (the exporter builds one PhysicsRenderer
+per sequence with `PhysicsRenderer.for_world`), `needle bench render --renderer physics`,
+`python -m needle.drivers.sim.physics.reference`. Costs: a few tenths of a CPU second per frame
+(scatterer count x receive aperture), 50-100x the fast renderer; numba uses every core it is given.
 """

@@ -20,7 +20,8 @@ import numpy as np
 from needle.drivers.sim.media import MediumParams, preset
 from needle.drivers.sim.physics.arrays import ScannerParams, TransducerArray
 from needle.drivers.sim.physics.beamform import Beamformer, BeamGrid
-from needle.drivers.sim.physics.calibration import Levels, measure_noise_response, measure_point_response
+from needle.drivers.sim.physics.calibration import (Levels, analytic_widths, measure_noise_response,
+                                                    measure_point_response)
 from needle.drivers.sim.physics.rf import RFSynthesizer
 from needle.drivers.sim.physics.scan_convert import ScanConverter
 from needle.drivers.sim.physics.scatterers import (ELEVATION_CUT, NeedleLook, Points, TissueLook, TissueScatterers,
@@ -89,15 +90,15 @@ class PhysicsRenderer:
 
     @staticmethod
     def _beam_grid(array: TransducerArray, range_max: float, oversample: float = 1.0) -> BeamGrid:
-        """Samples every half axial width; lines every half lateral width (-6 dB, Hann receive
-        aperture: lambda * range / half-aperture) at the range where that is tightest; `oversample`
-        times denser (for measuring the speckle, not needed for display)."""
+        """Samples every half axial width; lines every half lateral width (the analytic -6 dB widths)
+        at the range where that is tightest; `oversample` times denser (for measuring the speckle,
+        not needed for display)."""
         if not oversample >= 1.0:
             raise ValueError(f"oversample {oversample}: must be >= 1")
-        range_step = array.pulse.axial_fwhm(array.c) / 2.0 / oversample
-        ranges = np.arange(0.0, range_max + 2.0 * range_step, range_step)
         r = np.linspace(max(0.1 * range_max, 3e-3), range_max, 64)
-        lateral = array.wavelength * r / array.half_aperture(r)
+        axial, lateral = analytic_widths(array, r)
+        range_step = axial / 2.0 / oversample
+        ranges = np.arange(0.0, range_max + 2.0 * range_step, range_step)
         if array.linear:
             step = float(np.min(lateral)) / 2.0 / oversample
         else:
