@@ -234,3 +234,35 @@ def test_master_checks_the_expected_identity(channel):
     finally:
         bus.close()
         rack.close()
+
+
+def test_e35_drives_in_their_own_process_over_udp_multicast(multicast_bus):
+    """The peer as a separate program (as the dry run starts it), the master in this process."""
+    import subprocess
+    import sys
+
+    command = [sys.executable, str(Path(__file__).parent / "peers" / "cia402_e35.py"), "--interface", "udp_multicast",
+               "--channel", multicast_bus.channel, "--port", str(multicast_bus.port),
+               "--nodes", *map(str, NODES.values())]
+    peers = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    bus = None
+    try:
+        assert "e35 drives" in peers.stdout.readline()
+        text = scenario_text("unused").replace('interface = "virtual"', 'interface = "udp_multicast"')
+        scenario = loads_toml(text, Scenario, source="e35 multicast scenario")
+        config = stage_bus_config(scenario.drives, CYCLE, scenario.control.limits, simulated=False)
+        config = config.model_copy(update={"bus": multicast_bus, "heartbeat_timeout": 0.5, "max_missed_cycles": 25,
+                                           "sdo_timeout": 1.0})
+        bus = StageBus(config, WallClock())
+        bus.start()
+        bus.enable(timeout=3.0)
+        start = bus.axes["needle"].last_sample.position
+        bus.run_until(lambda: False, timeout=0.5,
+                      each_cycle=lambda s: bus.set_target("needle", start + 0.001))
+        assert bus.axes["needle"].last_sample.position == pytest.approx(start + 0.001, abs=2 / CPM)
+        assert not bus.faults()
+    finally:
+        if bus is not None:
+            bus.close()
+        peers.terminate()
+        peers.wait(timeout=5)
