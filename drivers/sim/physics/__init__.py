@@ -17,6 +17,7 @@ precomputed speckle textures.
   presets.py       the physics scanner's default display geometries (linear, convex)
   bench.py         frames/s against the fast renderer in the same run; PSF figures
   reference.py     the PSF against pymust (SIMUS), an optional reference (pip install .[reference])
+  sheet.py         physics vs fast renderer on the same hard-test scenes (contact sheet)
 
 Use: `needle synth --renderer physics --preset hard-test` (the exporter builds one PhysicsRenderer
 per sequence with `PhysicsRenderer.for_world`), `needle bench render --renderer physics`,
