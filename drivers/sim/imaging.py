@@ -15,7 +15,6 @@ wide specular lobe, a shaft that stays bright at steep angles while its tip does
 from __future__ import annotations
 
 import math
-from typing import Literal
 
 import numpy as np
 from pydantic import Field, model_validator

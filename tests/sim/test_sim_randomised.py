@@ -3,6 +3,7 @@ geometries, determinism, meta.json, the hard test set's composition, the rendere
 import dataclasses
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -40,7 +41,6 @@ def test_convex_image_is_black_outside_the_fan_and_lit_inside():
     renderer = Renderer.for_world(world, medium=bright)
     image = renderer.render(world.snapshot())
     fan = renderer.scan.fan_mask()
-    import cv2
     outside = cv2.erode((~fan).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # 1 px of edge blending
     assert outside.sum() > 0.2 * fan.size            # a real fan: much of the frame is outside it
     assert image[outside].max() == 0                 # black outside the fan, as a scanner shows it
@@ -63,9 +63,8 @@ def autocorrelation_width(image: np.ndarray, axis: int) -> float:
     return float(below - 1 + (line[below - 1] - 0.5) / (line[below - 1] - line[below]))
 
 
-@pytest.mark.parametrize("psf", [((0.9, 1.4), (1.8, 2.8))])
-def test_speckle_grain_follows_the_drawn_psf_width(psf):
-    (axial_a, lateral_a), (axial_b, lateral_b) = psf
+def test_speckle_grain_follows_the_drawn_psf_width():
+    (axial_a, lateral_a), (axial_b, lateral_b) = (0.9, 1.4), (1.8, 2.8)   # fine and coarse grain
     widths = []
     for axial, lateral in ((axial_a, lateral_a), (axial_b, lateral_b)):
         ranges = ImagingRanges(convex_fraction=0.0, psf_axial_px=(axial, axial), psf_lateral_px=(lateral, lateral),
@@ -90,8 +89,6 @@ def test_speckle_grain_follows_the_drawn_psf_width(psf):
 def tip_peak(renderer: Renderer, scene) -> tuple[float, float]:
     """Where the rendered tip echo is: the intensity-weighted centre of the tip-only difference image
     (tip present vs. tip far away, shaft removed) around its peak."""
-    import cv2
-
     alone = dataclasses.replace(scene, shaft=np.empty((0, 3)))
     without = dataclasses.replace(alone, tip=np.array([0.0, 0.0, -1.0]))
     difference = renderer.render(alone).astype(np.float64) - renderer.render(without).astype(np.float64)
