@@ -11,17 +11,8 @@ from needle.cli import main as cli_main
 from needle.errors import DataError
 from needle.perception.calibration import (IDENTITY, Calibration, correct_frames, expected_calibration_error,
                                            fit_isotonic, fit_platt, reliability_table)
-from needle.perception.checkpoint import read_checkpoint, save_checkpoint, write_calibration
-from needle.perception.model import build_model, preset
+from needle.perception.checkpoint import load_model, read_checkpoint, save_checkpoint, write_calibration
 from needle.perception.tracker import Tracker, TrackerConfig
-
-TINY = dict(search_size=64, template_size=32, dim=8, heads=1, state=4, motion_length=6, motion_token_stride=2,
-            head_channels=8, lite_widths=(4, 8, 8))
-
-
-def tiny_model(seed=0):
-    torch.manual_seed(seed)
-    return build_model(preset("lite", **TINY)).eval()
 
 
 def overconfident(n, seed):
@@ -73,9 +64,8 @@ def test_correct_means_tip_within_a_millimetre():
     assert not correct_frames([[np.nan, 0, 1, 1]], [[0, 0, 1, 1]], (0.3, 0.3))[0]
 
 
-def test_calibration_travels_in_the_checkpoint_and_weights_stay(tmp_path):
-    model = tiny_model()
-    path = save_checkpoint(tmp_path / "m.pt", model, meta={"epochs": 2})
+def test_calibration_travels_in_the_checkpoint_and_weights_stay(tmp_path, tiny_checkpoint):
+    path = save_checkpoint(tmp_path / "m.pt", load_model(tiny_checkpoint)[0], meta={"epochs": 2})
     with pytest.warns(UserWarning, match="no confidence calibration"):
         old = Tracker.from_checkpoint(path)
     assert old.calibration == IDENTITY
@@ -99,8 +89,8 @@ def test_calibration_travels_in_the_checkpoint_and_weights_stay(tmp_path):
         Tracker.from_checkpoint(tmp_path / "broken.pt")
 
 
-def test_tracker_thresholds_apply_to_the_calibrated_confidence():
-    model = tiny_model()
+def test_tracker_thresholds_apply_to_the_calibrated_confidence(tiny_checkpoint):
+    model, _ = load_model(tiny_checkpoint)
     raw = {"value": 0.3}
     model.decode = lambda maps: (torch.tensor([[28.0, 28.0, 8.0, 8.0]]), torch.tensor([raw["value"]]))
     image = np.random.default_rng(0).integers(0, 256, (120, 160), dtype=np.uint8)
@@ -129,9 +119,9 @@ def _tiny_dataset(root):
     write_lists(root, {"val": ["a"], "test": ["b"]})
 
 
-def test_calibrate_command_fits_and_measures(tmp_path, capsys):
+def test_calibrate_command_fits_and_measures(tmp_path, capsys, tiny_checkpoint):
     _tiny_dataset(tmp_path / "data")
-    checkpoint = save_checkpoint(tmp_path / "m.pt", tiny_model())
+    checkpoint = tiny_checkpoint
     out = tmp_path / "calibrated.pt"
     assert cli_main(["calibrate", "--checkpoint", str(checkpoint), "--data", str(tmp_path / "data"), "--out", str(out),
                      "--probe-every", "1", "--json"]) == 0
@@ -149,14 +139,14 @@ def test_calibrate_command_fits_and_measures(tmp_path, capsys):
     assert (tmp_path / "report" / "reliability.png").stat().st_size > 0
 
 
-def test_training_ends_by_calibrating_its_model_on_the_validation_split(tmp_path):
+def test_training_ends_by_calibrating_its_model_on_the_validation_split(tmp_path, tiny_checkpoint):
     from needle.perception.datasets.got10k import load_dataset
     from needle.perception.training.config import train_config
     from needle.perception.training.trainer import calibrate_run
 
     _tiny_dataset(tmp_path / "data")
     run = tmp_path / "run"
-    checkpoint = save_checkpoint(run / "model.pt", tiny_model(), meta={"epoch": 3})
+    checkpoint = save_checkpoint(run / "model.pt", load_model(tiny_checkpoint)[0], meta={"epoch": 3})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")                      # a random model may be wrong on every frame
         figures = calibrate_run(checkpoint, load_dataset(tmp_path / "data", "val"), train_config("lite"),
