@@ -18,20 +18,8 @@ STOP_MODES = ("QUICK_STOP",)
 HOLD_MODES = ("TRACKING_LOST", "SEARCH", "FAULT", "QUICK_STOP")
 REST_SPEED = 1e-5      # m/s
 
-BASE = """
-name = "{name}"
-seed = 3
-[world]
-medium = "phantom"
-case = "in_plane_moving"
-insertion_angle_deg = 30.0
-curvature = 0.5
-[insertion]
-speed = 0.002
-target_depth = 0.04
-start_delay = 0.3
-hold = 0.5
-[tracker]
+# what every row's scenario shares after its bench and insertion: tracker, clock, drives, the injection
+RUN = """[tracker]
 kind = "{tracker}"
 [clock]
 duration = {duration}
@@ -47,6 +35,21 @@ t = {t}
 duration = {length}
 axis = "{axis}"
 """
+
+BASE = """
+name = "{name}"
+seed = 3
+[world]
+medium = "phantom"
+case = "in_plane_moving"
+insertion_angle_deg = 30.0
+curvature = 0.5
+[insertion]
+speed = 0.002
+target_depth = 0.04
+start_delay = 0.3
+hold = 0.5
+""" + RUN
 
 # Out-of-plane at 60 degrees, the bevel bending the tip away from the probe stage's reach: the
 # nominal path to the target stays within probe_y's 30 mm (the load check passes), the bent tip
@@ -66,22 +69,7 @@ speed = 0.005
 target_depth = 0.08
 start_delay = 0.3
 hold = 0.5
-[tracker]
-kind = "{tracker}"
-[clock]
-duration = {duration}
-[drives]
-transport = "{transport}"
-channel = "rel-{name}"
-[output]
-video = false
-{extra}
-[[injections]]
-kind = "{kind}"
-t = {t}
-duration = {length}
-axis = "{axis}"
-"""
+""" + RUN
 TEMPLATES = {"in_plane": BASE, "false_lock": FALSE_LOCK}
 
 
@@ -117,13 +105,17 @@ ROWS = (
         reaction="quick stop of every axis"),
     Row("EMCY over-current", "emcy_overcurrent", ("EMCY",), "canopen", axis="probe_x",
         detection="drive EMCY 0x2310 (and FAULT in the statusword)", reaction="quick stop of every axis"),
-    Row("EMCY following error (needle mechanism jams)", "following_error", ("EMCY",), "canopen",
-        detection="drive: following error > 0x6065 window for 0x6066 -> EMCY 0x8611", reaction="quick stop of every axis"),
+    Row("EMCY following error (needle mechanism jams)", "following_error", ("EMCY", "MOTION_NOT_ALLOWED"), "canopen",
+        detection="control safety: the needle setpoint runs more than the blind-advance budget (+ one plan step) past "
+                  "the last confirmed tip, before the drive's following error > 0x6065 window -> EMCY 0x8611",
+        reaction="quick stop of every axis"),
     Row("bus-off / interface error", "can_bus_off", ("BUS_ERROR",), "canopen",
         detection="python-can raises CanError on send -> BUS_ERROR",
         reaction="every axis latched; drives get no new setpoints and hold (CSP), watchdogs stop them"),
-    Row("frozen encoder (needle)", "frozen_encoder", ("ENCODER_FROZEN",), "canopen",
-        detection="master: position actual unchanged 5 SYNCs while the setpoint is beyond the following-error window",
+    Row("frozen encoder (needle)", "frozen_encoder", ("ENCODER_FROZEN", "MOTION_NOT_ALLOWED"), "canopen",
+        detection="control safety: the needle setpoint runs more than the blind-advance budget (+ one plan step) past "
+                  "the last confirmed tip, before the master sees position actual unchanged 5 SYNCs with the "
+                  "setpoint beyond the following-error window",
         reaction="quick stop of every axis"),
     Row("encoder jump (needle, +5 mm)", "encoder_jump", ("ENCODER_JUMP",), "canopen",
         detection="control safety: position step larger than v_max dt + a_max dt^2 / 2 + 0.2 mm",
