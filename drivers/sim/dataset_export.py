@@ -87,7 +87,8 @@ HARD_TEST_SEED_BASE = 0x4A7D000   # far from the training presets' seeds (seed *
 def hard_test_preset(seed: int = 0, stroke: float = 0.045) -> ExportPreset:
     """Tracker-separating test set, full frame rate: {phantom, tissue} x 3 cases x 3 set-ups
     (10 deg at 1 mm/s, 30 deg at 1.5 mm/s, 50 deg at 2 mm/s) = 18 whole insertions of up to
-    `stroke` (fitted to each drawn view: ~10-45 s, ~300-1350 frames), randomised imaging, hard
+    `stroke` (fitted to each drawn view: ~10-45 s, ~300-1350 frames), randomised imaging with linear
+    and convex probes alternating (9 each; 3 of each per case), hard
     conditions: a second needle or retraction trace, bright lines across the path, reflectors near
     the tip, cysts, a shadowing body, probe sway, out-of-plane drifts of 1-5 s."""
     setups = []
@@ -95,7 +96,7 @@ def hard_test_preset(seed: int = 0, stroke: float = 0.045) -> ExportPreset:
     for index, (medium, case, (angle, speed)) in enumerate(itertools.product(MEDIA, CASES, variants)):
         setups.append(SequenceSetup(medium=medium, case=case, angle_deg=angle, speed=speed, stroke=stroke,
                                     repetition=0, seed=HARD_TEST_SEED_BASE + seed * 1000 + index,
-                                    imaging="randomised", conditions="hard"))
+                                    imaging="randomised", probe=("linear", "convex")[index % 2], conditions="hard"))
     return ExportPreset("hard-test", tuple(setups), frame_step=1, only_split="test")
 
 

@@ -49,6 +49,8 @@ class SequenceSetup(StrictModel):
     spread: bool = Field(True, description="draw per-sequence parameter spread from the seed")
     imaging: Literal["fixed", "randomised"] = Field(
         "fixed", description="fixed: the paper's linear 856 x 492 px scanner; randomised: drawn from the ranges")
+    probe: Literal["drawn", "linear", "convex"] = Field(
+        "drawn", description="randomised imaging: the probe geometry kind (drawn: as the ranges' convex_fraction)")
     conditions: Literal["standard", "hard"] = Field(
         "standard", description="hard: distractors near the path, tip-invisible stretches, probe sway")
 
@@ -97,6 +99,8 @@ def plan(setup: SequenceSetup, ranges: ImagingRanges | None = None, **world_over
     # the imaging and distractor draws have their own streams, so a fixed-imaging plan is unchanged
     extra = np.random.default_rng(np.random.SeedSequence([setup.seed, 0x1A6]))
     tissue = setup.medium == "tissue"
+    if setup.probe != "drawn":
+        ranges = (ranges or ImagingRanges()).model_copy(update={"convex_fraction": float(setup.probe == "convex")})
     imaging = draw_imaging(extra, ranges) if setup.imaging == "randomised" else None
     image = ImageConfig() if imaging is None else ImageConfig(**imaging.image_update())
     stroke = _fitted_stroke(setup, image) if imaging is not None else setup.stroke

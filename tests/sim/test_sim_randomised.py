@@ -198,6 +198,8 @@ def test_drawn_imaging_stays_in_the_documented_ranges():
 def test_hard_test_set_has_invisible_stretches_distractors_and_whole_insertions():
     preset_ = hard_test_preset(0)
     assert len(preset_.setups) == 18 and preset_.frame_step == 1 and preset_.only_split == "test"
+    kinds = [plan(setup).imaging.probe.kind for setup in preset_.setups]
+    assert kinds.count("convex") == kinds.count("linear") == 9
     absent = total = 0
     runs = []
     for setup in preset_.setups[::3]:

@@ -45,3 +45,6 @@ def test_render_bench_reports_frames_per_second():
     for key in ("phantom/in_plane_moving", "tissue/out_of_plane"):
         assert figures[key]["render_fps"] > 0 and figures[key]["image"] == "492x856"
     assert figures["baseline_naive_speckle_per_frame"]["render_fps"] > 0
+    for kind in ("linear", "convex"):   # randomised imaging, against the fixed imaging of the same run
+        figure = figures[f"randomised-{kind}/tissue/out_of_plane"]
+        assert figure["image"] == "492x856" and figure["vs_fixed_imaging"] > 0
