@@ -30,6 +30,7 @@ from needle.control.model import NeedleModel
 # The image sees the along-path motion only where the axis has a component in the image plane's
 # x-z directions; below this squared fraction (a needle nearly perpendicular to the plane) it cannot.
 MIN_IN_IMAGE = 0.1
+ELEVATION_SAMPLES = 21      # points across the slice at which an observation's possible elevations are checked
 
 
 @dataclass(frozen=True)
@@ -68,24 +69,31 @@ class TipRegion:
     def check(self, point: np.ndarray, half_slice: float, depth: float, lag: float,
               noise: float) -> Optional[Rejection]:
         """`point`: the observation in W (its y = the imaging plane's elevation); the tip may be
-        anywhere within +-half_slice of it in y. `noise`: the tracker's localisation allowance, m."""
+        anywhere within +-half_slice of it in y. `noise`: the tracker's localisation allowance, m.
+        Along the axis and across it are checked separately (a tube with flat ends, not a capsule):
+        a point of the shaft behind the shortest cut is not inside just because it is near the axis."""
         band = self.band(depth, lag)
         e, d = self.needle.entry_point, self.needle.direction
-        lo = point - np.array([0.0, half_slice, 0.0])
-        hi = point + np.array([0.0, half_slice, 0.0])
-        allowed = band.radius + noise
-        miss = segment_distance(lo, hi, e + band.shortest * d, e + band.longest * d)
-        if miss <= allowed:
+        elevations = np.linspace(-half_slice, half_slice, ELEVATION_SAMPLES)
+        points = np.asarray(point, float)[None, :] + np.outer(elevations, [0.0, 1.0, 0.0])
+        rel = points - e
+        along = rel @ d
+        across = np.linalg.norm(rel - np.outer(along, d), axis=1)
+        reach = band.radius + noise
+        near_axis = across <= reach
+        inside = near_axis & (along >= band.shortest - noise) & (along <= band.longest + noise)
+        if inside.any():
             return None
-        on_shaft = segment_distance(lo, hi, e, e + band.shortest * d)
-        if on_shaft <= allowed:
-            behind = band.shortest - float(d @ (point - e))
-            return Rejection("ON_SHAFT", f"on the needle's shaft about {max(behind, 0.0) * 1e3:.1f} mm behind the "
-                             f"shortest cut the tip can have ({band.shortest * 1e3:.1f} mm at encoder depth "
-                             f"{depth * 1e3:.1f} mm)", miss - allowed)
-        return Rejection("OFF_PATH", f"{miss * 1e3:.1f} mm from the insertion axis between cut lengths "
-                         f"{band.shortest * 1e3:.1f} and {band.longest * 1e3:.1f} mm (allowed "
-                         f"{allowed * 1e3:.1f} mm: bending, registration, tracker noise)", miss - allowed)
+        if near_axis.any() and (along[near_axis] < band.shortest - noise).all():
+            behind = float(np.min(band.shortest - along[near_axis]))
+            return Rejection("ON_SHAFT", f"on the needle's shaft {behind * 1e3:.1f} mm behind the shortest cut the "
+                             f"tip can have ({band.shortest * 1e3:.1f} mm at encoder depth {depth * 1e3:.1f} mm)",
+                             behind - noise)
+        miss = float(np.min(np.maximum(across - reach, 0.0) + np.maximum(band.shortest - noise - along, 0.0)
+                            + np.maximum(along - band.longest - noise, 0.0)))
+        return Rejection("OFF_PATH", f"{miss * 1e3:.1f} mm outside where the tip can be (cut length "
+                         f"{band.shortest * 1e3:.1f} to {band.longest * 1e3:.1f} mm, within {reach * 1e3:.1f} mm of the "
+                         f"axis: bending, registration, tracker noise)", miss)
 
     def offset_drift(self, depth: float) -> float:
         """How fast (m per m of travel) a true tip's along-path offset, as the image sees it, may fall:
@@ -117,25 +125,3 @@ def out_of_plane(tip_elevation: float, elevation_sigma: float, plane: float, hal
     return Rejection("OUT_OF_PLANE", f"the tip is predicted {abs(tip_elevation - plane) * 1e3:.1f} mm from the "
                      f"imaging plane (slice half-width {half_slice * 1e3:.1f} mm, elevation sigma "
                      f"{elevation_sigma * 1e3:.1f} mm): an echo in the plane is where the shaft crosses it", offset)
-
-
-def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
-    """Shortest distance between the segments p0-p1 and q0-q1 (either may be a point)."""
-    u, v, w = p1 - p0, q1 - q0, p0 - q0
-    a, b, c, d, e = float(u @ u), float(u @ v), float(v @ v), float(u @ w), float(v @ w)
-    eps = 1e-18
-    if a <= eps and c <= eps:
-        return float(np.linalg.norm(w))
-    if a <= eps:
-        s, t = 0.0, float(np.clip(e / c, 0.0, 1.0))
-    elif c <= eps:
-        s, t = float(np.clip(-d / a, 0.0, 1.0)), 0.0
-    else:
-        denom = a * c - b * b
-        s = float(np.clip((b * e - c * d) / denom, 0.0, 1.0)) if denom > eps else 0.0
-        t = (b * s + e) / c
-        if t < 0.0:
-            t, s = 0.0, float(np.clip(-d / a, 0.0, 1.0))
-        elif t > 1.0:
-            t, s = 1.0, float(np.clip((b - d) / a, 0.0, 1.0))
-    return float(np.linalg.norm(w + s * u - t * v))

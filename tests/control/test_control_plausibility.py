@@ -17,7 +17,7 @@ from needle.perception.types import TipObservation
 
 from needle.control.config import ControlConfig, NeedleKinematics, SupervisorConfig
 from needle.control.estimator import Outcome, TipEstimator
-from needle.control.plausibility import TipRegion, out_of_plane, segment_distance
+from needle.control.plausibility import TipRegion, out_of_plane
 from needle.control.reachability import Workspace, check_reachable
 from needle.control.types import TrackingStatus
 
@@ -98,13 +98,6 @@ def test_a_tip_predicted_out_of_the_plane_is_not_taken_from_an_echo_in_it():
     assert out_of_plane(0.0, 5e-4, 0.0, 1.5e-3) is None
     rejection = out_of_plane(4e-3, 5e-4, 0.0, 1.5e-3)
     assert rejection is not None and rejection.code == "OUT_OF_PLANE" and "shaft crosses" in rejection.reason
-
-
-def test_segment_distance():
-    o, x, y = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
-    assert segment_distance(o, x, o + y, x + y) == pytest.approx(1.0)          # parallel
-    assert segment_distance(o, x, np.array([0.5, -1, 1]), np.array([0.5, 1, 1])) == pytest.approx(1.0)  # crossing
-    assert segment_distance(o, o, 2 * x, 3 * x) == pytest.approx(2.0)           # a point
 
 
 def test_tracking_starts_only_after_k_consistent_observations():

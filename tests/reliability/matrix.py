@@ -263,8 +263,10 @@ def log_records(out: Path):
 
 
 # ---------------------------------------------------------------- trust: blind advance after the last good sighting
-TRUST_RADIUS = 2e-3     # m: a confident observation within this of the true tip (in the image), with the tip
+TRUST_RADIUS = 1e-3     # m: a confident observation within this of the true tip (in the image), with the tip
                         # in the beam, tells the truth (the simulated tracker's noise is 1.5 px = 0.45 mm)
+# injections whose every observation is wrong while they act (a fixed point stays near the tip at first)
+UNTRUTHFUL = ("tracker_wrong", "tracker_off_image", "tracker_on_shaft", "tracker_fixed_point")
 NAMED_STOPS = ("TIP_UNCONFIRMED", "TIP_UNREACHABLE", "TARGET_UNREACHABLE")
 
 
@@ -296,6 +298,9 @@ def blind_advance(run: ClosedLoopRun, events) -> BlindAdvance:
     error = np.linalg.norm((centre - np.asarray(s["tip_px"])) * spacing, axis=1)
     confident = np.asarray(s["confidence"], dtype=float) >= 0.3
     true = (error <= TRUST_RADIUS) & ~np.asarray(s["absent"], dtype=bool)
+    for injection in run.scenario.injections:
+        if injection.kind in UNTRUTHFUL:
+            true &= ~((t >= injection.t) & (t < injection.t + injection.duration))
     inserting = np.isin(np.asarray(s["mode"]), ("INSERT", "TRACKING_LOST", "SEARCH"))
     good_t = t[confident & true]
     wrong = np.flatnonzero(confident & ~true & inserting)
