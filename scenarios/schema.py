@@ -3,8 +3,11 @@
 A scenario names the bench (the simulated world), the insertion (speed, target), the tracker, the
 controller settings, the clock, the drives and their transport, the image source and the injections.
 Every table is optional except what differs from the defaults; unknown keys are errors that name the
-file and the key. `[control]` is the control layer's own ControlConfig; the runner fills in what the
-bench defines (needle entry/direction calibration, target point, insertion speed) unless given.
+file and the key. `[control]` is the control layer's own ControlConfig; while `control_defaults` is
+true the runner fills in what the bench and `[insertion]` define (needle entry/direction calibration,
+target point, insertion speed, cycle times: scenarios/runner.py RUNNER_FILLS), and a scenario that
+sets one of those under `[control]` is refused rather than silently overwritten. Injections must
+start inside the run. `needle run --check` validates a scenario (and its reachability) without running.
 """
 from __future__ import annotations
 
