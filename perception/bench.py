@@ -3,7 +3,9 @@
 speed ratio at the paper's sizes, and forward + backward time of one training batch.
 
 Weights are random (speed does not depend on them). Frames are synthetic 492 x 856 speckle images
-(the paper's frame size); the tip box is 24 x 24 px. End to end, the tracker runs with `--threads` CPU
+(the paper's frame size); the tip box is 24 x 24 px. Re-detection is off: random weights are never
+confident, so it would run every few frames (up to 6 extra forward passes each), which a tracker that
+holds the tip does not. End to end, the tracker runs with `--threads` CPU
 threads (TrackerConfig.threads: torch intra-op and the numba scan, perception/threads.py) and, in the
 same run and interleaved block by block so that a change of machine load hits all alike, with the other
 count of 1 / 2 threads and with the per-submap SSMX-Corr layout: ratios between them are the figures
@@ -130,22 +132,29 @@ def _scan_flops(config) -> float:
     return 8.0 * sequences * config.inner * tokens * config.state * config.heads
 
 
-def _interleaved(trackers: dict, stream, frames: int, blocks: int = 5) -> dict[str, np.ndarray]:
-    """End-to-end latencies of each tracker, `frames` each, taken in alternating blocks."""
+def _interleaved(trackers: dict, stream, frames: int, blocks: int = 5) -> dict[str, tuple[np.ndarray, float]]:
+    """Each tracker's end-to-end latencies (`frames` each, taken in alternating blocks) and the CPU time
+    of the process (all its threads) per frame."""
     latencies: dict[str, list[float]] = {key: [] for key in trackers}
+    cpu = dict.fromkeys(trackers, 0.0)
     block = max(frames // blocks, 1)
     while len(latencies[next(iter(trackers))]) < frames:
         for key, tracker in trackers.items():
             count = min(block, frames - len(latencies[key]))
+            start = time.process_time()
             latencies[key] += [tracker.track(next(stream)[0]).latency for _ in range(count)]
-    return {key: np.array(values) for key, values in latencies.items()}
+            cpu[key] += time.process_time() - start
+    return {key: (np.array(values), cpu[key] / len(values)) for key, values in latencies.items()}
 
 
-def _speed(latencies: np.ndarray) -> dict:
+def _speed(latencies: np.ndarray, cpu_per_frame: float) -> dict:
+    # CPU time per frame: with one thread, about the latency on an idle core however loaded the machine
+    # is; with more, spinning threads show up in it
     return {"frames_per_s": float(len(latencies) / latencies.sum()),
             "frames_per_s_at_median_latency": float(1.0 / np.median(latencies)),
             "latency_ms": {"median": float(np.median(latencies)) * 1e3,
-                           "p90": float(np.percentile(latencies, 90)) * 1e3, "min": float(latencies.min()) * 1e3}}
+                           "p90": float(np.percentile(latencies, 90)) * 1e3, "min": float(latencies.min()) * 1e3},
+            "cpu_ms_per_frame": cpu_per_frame * 1e3}
 
 
 def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int, seed: int,
@@ -157,7 +166,11 @@ def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int
     config = preset(name)
     torch.manual_seed(seed)
     model = build_model(config)
-    tracker = Tracker(model, TrackerConfig(device=str(device), threads=threads))
+
+    def make_tracker(model, threads):
+        return Tracker(model, TrackerConfig(device=str(device), threads=threads, redetect=False))
+
+    tracker = make_tracker(model, threads)
     sequences, tokens = config.scan_sequences
     out: dict = {"parameters": sum(p.numel() for p in model.parameters()),
                  "search_px": config.search_size, "template_px": config.template_size,
@@ -178,22 +191,22 @@ def _bench_preset(name: str, device: torch.device, frames: int, train_batch: int
     trackers = {"main": tracker}
     other = 2 if threads == 1 else 1
     if device.type == "cpu":
-        trackers[f"threads_{other}"] = Tracker(model, TrackerConfig(device=str(device), threads=other))
+        trackers[f"threads_{other}"] = make_tracker(model, other)
     if config.correlation == "ssm":
         torch.manual_seed(seed)
         per_submap = build_model(preset(name, xcorr_scan="per_submap"))
-        trackers["per_submap"] = Tracker(per_submap, TrackerConfig(device=str(device), threads=threads))
+        trackers["per_submap"] = make_tracker(per_submap, threads)
     for key, each in trackers.items():
         if each is not tracker:
             each.init(image, (400.0, 200.0, 24.0, 24.0))
         for _ in range(2):                  # warm-up
             each.track(next(stream)[0])
     latencies = _interleaved(trackers, stream, frames)
-    main = _speed(latencies.pop("main"))
+    main = _speed(*latencies.pop("main"))
     out.update(threads=threads, torch_threads=torch_threads_for(threads) if device.type == "cpu" else None,
                openmp_passive=OPENMP_PASSIVE, **main)
     for key, values in latencies.items():
-        speed = _speed(values)
+        speed = _speed(*values)
         speed["median_latency_ratio_to_main"] = speed["latency_ms"]["median"] / main["latency_ms"]["median"]
         out[key] = speed
     # Pass 2, module hooks: where the time goes (hooks add a little overhead; CUDA is synchronised).
