@@ -154,20 +154,21 @@ def test_consecutive_rejections_declare_lost_then_reacquire(plant_cls):
     geometry = ImageGeometry()
 
     def wrong_offset(plant, obs):
-        # from 1 s on the needle has bent 5 mm more than it did: every observation jumps
+        # from 1 s on the needle has bent 3 mm more than it did: every observation jumps (by more
+        # than the chi-square gate allows, by less than the kinematic region does)
         if plant.t >= 1.0:
             x, y, w, h = obs.box
-            return TipObservation(obs.t_acquired, (x + 5e-3 / geometry.spacing_x, y, w, h),
+            return TipObservation(obs.t_acquired, (x + 3e-3 / geometry.spacing_x, y, w, h),
                                   obs.confidence, obs.latency, obs.frame_index)
         return obs
 
     est, records, events = simulate(plant_cls, seconds=2.0, seed=7, hook=wrong_offset)
-    gated = [e for e in events if e.code == "OBSERVATION_GATED"]
+    gated = [e for e in events if e.code in ("OBSERVATION_GATED", "OBSERVATION_IMPLAUSIBLE")]
     assert len(gated) >= n
     # after being lost the estimator widened its prior and locked onto the new offset
     last = records[-1]
     assert last[2].status is TrackingStatus.TRACKING
-    shifted_truth = last[1] + np.array([5e-3, 0, 0])
+    shifted_truth = last[1] + np.array([3e-3, 0, 0])
     assert abs(last[2].tip_position[0] - shifted_truth[0]) < 1e-3
 
 

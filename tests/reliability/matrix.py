@@ -91,6 +91,7 @@ class Row:
     template: str = "in_plane"  # which scenario it runs in (TEMPLATES)
     trust: bool = False       # a tracker that is confidently wrong: the needle's advance after the last
                               # truthful observation must stay within the blind-advance budget
+    trust_slack: float = 1e-4  # m beyond the budget allowed for that (braking; see the fixed-point row)
 
 
 ROWS = (
@@ -153,6 +154,9 @@ ROWS = (
         reaction="needle brakes and holds, probe searches"),
     Row("tracker confidently wrong: stuck on a fixed point", "tracker_fixed_point",
         ("OBSERVATION_IMPLAUSIBLE", "BLIND_ADVANCE", "MODE_CHANGE"), length=5.0, final_modes=HOLD_MODES, trust=True,
+        # the along-path offset is smoothed (weight 0.2 per observation), so the depth a fixed point
+        # accounts for lags it by about four frames: 0.27 mm at 2 mm/s on top of the budget
+        trust_slack=3e-4,
         detection="progress: the observations stop moving with the needle (NO_PROGRESS), blind-advance budget "
                   "(1 mm) -> TRACKING_LOST",
         reaction="needle brakes and holds, probe searches; no re-acquisition on the fixed point"),

@@ -20,7 +20,6 @@ from needle.scenarios.replay import replay
 
 MAX_STOPPING = 1e-3    # m: a sanity bound (2 mm/s braked at 0.2 m/s^2 travels ~0.01 mm plus the reaction)
 BUDGET = 1e-3          # m: supervisor.blind_advance (the default)
-BRAKING_SLACK = 1e-4   # m: 5 mm/s braked at 0.1 m/s^2 travels 0.125 mm, but the stop is decided before the budget
 
 
 @pytest.mark.parametrize("row", ROWS, ids=[r.kind for r in ROWS])
@@ -61,7 +60,7 @@ def test_fault_matrix_row(row, tmp_path):
     # its braking) past where it was at the last observation that told the truth
     if row.trust:
         assert outcome.blind is not None and outcome.blind.first_wrong is not None, "the injection never acted"
-        assert outcome.blind.advance <= BUDGET + BRAKING_SLACK, (outcome.blind, metrics["event_counts"])
+        assert outcome.blind.advance <= BUDGET + row.trust_slack, (outcome.blind, metrics["event_counts"])
     # the log replays: the same inputs give the same decisions (an injected solver failure is
     # internal to the control layer and is not re-injected by replay)
     if row.kind != "mpc_failure":
