@@ -101,6 +101,7 @@ class Renderer:
                                          + slabs[k].imag * slabs[(k + 1) % self.slab_count].imag)
                            for k in range(self.slab_count)]
         self._baked: tuple[Structures, np.ndarray | None] = (Structures(), None)  # sheets in the textures
+        self._prepared = _PreparedStructures(self, Structures())
         self._blend_key: tuple[int, float] | None = None
         self._blended = np.empty((rows, cols), np.float32)
         # electronic noise: a precomputed field (already scaled by the noise's row gain) read at a
@@ -227,6 +228,7 @@ class Renderer:
         probe = scene.probe
         if scene.structures is not self._baked[0]:
             self._bake_sheets(scene.structures)
+            self._prepared = _PreparedStructures(self, scene.structures)
         tissue = self._tissue_at_elevation(probe.y - oy)
         # tissue-frame offset of the probe, in texture pixels
         dx, dz = (probe.x - ox) / g.spacing_x, (probe.z - oz) / g.spacing_z
@@ -363,6 +365,22 @@ def _resample(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack([np.interp(where, arc, points[:, k]) for k in range(3)], axis=1)
 
 
+class _PreparedStructures:
+    """What the renderer keeps of one set of structures between frames: reflector positions and
+    levels as arrays, the tracks resampled along their length with their echo texture."""
+
+    def __init__(self, renderer: Renderer, structures: Structures):
+        self.structures = structures
+        self.reflector_positions = np.array([r.position for r in structures.reflectors], float).reshape(-1, 3)
+        self.reflector_levels = np.array([_db(r.level_db) for r in structures.reflectors], float)
+        self.tracks = []
+        for track in structures.tracks:
+            points = _resample(np.asarray(track.points, float), 2e-4)
+            arc = _NeedleLayer._arc(points)
+            texture = renderer.shaft_texture(arc) if track.kind == "needle" else renderer.trace_texture(arc)
+            self.tracks.append((track, points, texture))
+
+
 class _StructureLayer:
     """The tissue-fixed structures of one scene on the beam grid."""
 
@@ -435,13 +453,17 @@ class _StructureLayer:
 
     def add_reflectors(self, power: np.ndarray) -> None:
         """Bright point reflectors: PSF-shaped echoes weighted by the elevation beam profile."""
+        prepared = self.r._prepared
+        if not len(prepared.reflector_levels):
+            return
         stamp = self.r._stamp
         hy, hx = stamp.shape[0] // 2, stamp.shape[1] // 2
         height, width = power.shape
-        for reflector in self.s.reflectors:
-            p, col, row = self._grid(reflector.position)
-            level = _db(reflector.level_db) * float(beam_profile(p[1], self.half_width))
-            if level < 1e-2 or p[2] < 0:
+        p = prepared.reflector_positions + self.to_probe
+        cols, rows = self.r.scan.probe_to_grid(p[:, 0], p[:, 2])
+        levels = prepared.reflector_levels * beam_profile(p[:, 1], self.half_width)
+        for col, row, level, depth in zip(cols, rows, levels, p[:, 2]):
+            if level < 1e-2 or depth < 0:
                 continue
             c, r = int(math.floor(col)), int(math.floor(row))
             c0, c1, r0, r1 = c - hx, c + hx + 1, r - hy, r + hy + 1
@@ -484,15 +506,13 @@ class _NeedleLayer:
         # weak, diffuse, dotted echo and casts no shadow)
         casts = [np.ones(len(pts), bool)]
         to_probe = np.asarray(scene.tissue_offset) - probe
-        for track in scene.structures.tracks:
-            points = _resample(np.asarray(track.points) + to_probe, 2e-4)
-            arc = self._arc(points)
+        for track, tissue_points, texture in renderer._prepared.tracks:
+            points = tissue_points + to_probe
             if track.kind == "needle":
                 w, b = self._shaft_weights(points, points[-1] - points[0], _db(track.level_db), m.specular_width_deg,
-                                           m.specular_floor, renderer.shaft_texture(arc))
+                                           m.specular_floor, texture)
             else:
-                w, b = self._shaft_weights(points, points[-1] - points[0], _db(track.level_db), 90.0, 0.3,
-                                           renderer.trace_texture(arc))
+                w, b = self._shaft_weights(points, points[-1] - points[0], _db(track.level_db), 90.0, 0.3, texture)
             pts = np.concatenate([pts, points])
             weight, in_beam = np.concatenate([weight, w]), np.concatenate([in_beam, b])
             casts.append(np.full(len(points), track.kind == "needle"))
@@ -568,10 +588,16 @@ class _NeedleLayer:
         if self.cross_section:
             comet += splat
         splat = np.maximum(splat, comet)
-        level = _db(m.comet_db)
-        for shift in range(1, min(h, 20)):
-            level *= m.comet_decay
-            splat[shift:] += level * comet[:-shift]
+        # (on the comet's own bounding rows and columns: it is usually just the tip)
+        rows_lit, cols_lit = np.flatnonzero(comet.any(axis=1)), np.flatnonzero(comet.any(axis=0))
+        if len(rows_lit):
+            r0, c0, c1 = rows_lit[0], cols_lit[0], cols_lit[-1] + 1
+            source, target = comet[r0:, c0:c1], splat[r0:, c0:c1]
+            level = _db(m.comet_db)
+            for shift in range(1, min(h, 20)):
+                level *= m.comet_decay
+                if shift < len(source):
+                    target[shift:] += level * source[:-shift]
         source = splat.copy()
         for copy in range(1, m.reverb_count + 1):
             shift = copy * self.wall_px
