@@ -280,7 +280,7 @@ class BlindAdvance:
     last_trusted: float       # s: that sighting (the one before the worst blind stretch)
     first_wrong: float | None  # s: the first confident observation that was not the tip (None: there was none)
     stop: object | None       # the first named-stop Fault (or any Fault)
-    held_at: float | None     # s: when the needle was held (TRACKING_LOST) after the first wrong observation
+    held_at: float | None     # s: when the needle was held (TRACKING_LOST) after that sighting
 
     @property
     def time_to_stop(self) -> float | None:
@@ -318,6 +318,7 @@ def blind_advance(run: ClosedLoopRun, events) -> BlindAdvance:
     stop = next((e for e in events if type(e).__name__ == "Fault" and e.code in NAMED_STOPS), None) or \
         next((e for e in events if type(e).__name__ == "Fault"), None)
     first_wrong = float(t[wrong[0]]) if wrong.size else None
+    last = float(good_t[latest[valid][worst]])
     held = next((e.t for e in events if e.code == "MODE_CHANGE" and e.data.get("to") == "TRACKING_LOST"
-                 and first_wrong is not None and e.t >= first_wrong), None)
-    return BlindAdvance(float(max(blind[worst], 0.0)), float(good_t[latest[valid][worst]]), first_wrong, stop, held)
+                 and e.t >= last), None)
+    return BlindAdvance(float(max(blind[worst], 0.0)), last, first_wrong, stop, held)
