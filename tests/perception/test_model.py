@@ -1,5 +1,5 @@
 """MambaXCTrack: SSMX-Corr (global and per-submap layouts) against naive loops, how far a change reaches
-through the scan, the shipped per-submap checkpoints bit for bit, ablation switches, shapes, decode/targets."""
+through the scan, the shipped per-submap checkpoints reproduced, ablation switches, shapes, decode/targets."""
 from pathlib import Path
 
 import pytest
@@ -230,10 +230,12 @@ SHIPPED = Path(__file__).resolve().parents[2] / "perception" / "checkpoints"
 FIXTURE = Path(__file__).parent / "fixtures" / "per_submap_outputs.pt"
 
 
-def test_shipped_checkpoints_load_as_per_submap_and_give_the_old_outputs_bit_for_bit():
+def test_shipped_checkpoints_load_as_per_submap_and_give_the_old_outputs():
     """The fixture holds the head maps of the shipped lite / lite_v4 checkpoints computed by the code
     before the global layout existed (torch 1 thread, seed 13 inputs). Their stored configs have no
-    xcorr_scan: they load as per_submap and must reproduce those maps exactly."""
+    xcorr_scan: they load as per_submap and must reproduce those maps. The tolerance is float32
+    rounding only: the numba kernel is compiled with fast-math, so another CPU may differ in the last
+    bits, while any change of layout moves the maps by orders of magnitude more."""
     from needle.perception.checkpoint import load_model
 
     expected = torch.load(FIXTURE, weights_only=True)
@@ -250,7 +252,8 @@ def test_shipped_checkpoints_load_as_per_submap_and_give_the_old_outputs_bit_for
                 search = torch.rand(1, 1, c.search_size, c.search_size, generator=gen)
                 motion = torch.randn(1, c.motion_length, 2, generator=gen) * 3
                 for key, value in run(model, template, search, motion).items():
-                    assert torch.equal(value, expected[f"{name}/{backend}/{key}"]), (name, backend, key)
+                    torch.testing.assert_close(value, expected[f"{name}/{backend}/{key}"], rtol=1e-6, atol=1e-7,
+                                               msg=f"{name}/{backend}/{key}")
     finally:
         torch.set_num_threads(previous)
 
