@@ -56,6 +56,8 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--probe-every {args.probe_every}: must be >= 1")
     checkpoint = args.checkpoint or default_checkpoint()
     fitting = args.out is not None
+    if fitting:
+        _check_out(args.out, checkpoint)
     report = prepare_out(args.report) if args.report is not None else None
     model, meta = load_model(checkpoint)
     stored = stored_calibration(meta, checkpoint)
@@ -84,6 +86,16 @@ def main(args: argparse.Namespace) -> int:
         return 0
     print(_summary(figures))
     return 0
+
+
+def _check_out(out: Path, checkpoint: Path) -> None:
+    """Before any work: --out is a file name, and an existing file is only replaced when it is the
+    checkpoint being calibrated (updating it in place is asked for by naming it twice)."""
+    if out.is_dir():
+        raise UserError(f"--out {out}: is a folder; give the new checkpoint's file name")
+    if out.exists() and out.resolve() != Path(checkpoint).resolve():
+        raise UserError(f"--out {out}: file exists; choose a new name (or give --checkpoint {out} to update "
+                        "that checkpoint in place)")
 
 
 def _summary(figures: dict) -> str:

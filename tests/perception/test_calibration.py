@@ -156,3 +156,15 @@ def test_training_ends_by_calibrating_its_model_on_the_validation_split(tmp_path
     assert meta["epoch"] == 3 and meta["calibration"]["method"] == "isotonic"
     assert meta["calibration"]["fitted_on"]["data"].endswith("(val split)")
     assert json.loads((run / "calibration.json").read_text())["frames"]["all"] == 7 + 3   # streaming + probes
+
+
+def test_calibrate_command_refuses_a_bad_out_before_any_work(tmp_path, capsys, tiny_checkpoint):
+    _tiny_dataset(tmp_path / "data")
+    taken = tmp_path / "taken.pt"
+    taken.write_bytes(b"recorded")
+    for out, message in ((tmp_path, "is a folder"), (taken, "file exists")):
+        assert cli_main(["calibrate", "--checkpoint", str(tiny_checkpoint), "--data", str(tmp_path / "data"),
+                         "--out", str(out)]) != 0
+        error = capsys.readouterr().err
+        assert message in error and len(error.strip().splitlines()) == 1
+    assert taken.read_bytes() == b"recorded"
