@@ -115,8 +115,10 @@ mock_process = true
     path = tmp_path / "realtime.toml"
     path.write_text(text)
     out = tmp_path / "run"
-    assert main(["run", str(path), "--out", str(out), "--json", "--no-video"]) == 0
+    status = main(["run", str(path), "--out", str(out), "--json", "--no-video"])
     metrics = json.loads((out / "metrics.json").read_text())
+    # a run that ends without reaching its target (cut by its duration, or stopped) exits non-zero
+    assert status == (0 if metrics["target_reached"] else 1)
     assert (metrics["clock"], metrics["transport"], metrics["tracker"]) == ("realtime", "canopen", "ncc")
     assert metrics["frames"] > 20           # start-up (SDO set-up of 4 drives, two processes) takes seconds when busy
     # observations came back from the tracker process, stamped with their measured latency
@@ -153,7 +155,8 @@ def test_a_tracker_process_that_dies_stops_the_run_with_a_fault(tmp_path):
     from needle.scenarios.runner import ClosedLoopRun
 
     scenario = load_scenario(None).model_copy(deep=True)
-    scenario = scenario.model_validate({**scenario.model_dump(mode="python"),
+    # only what the default scenario sets, so that nothing the runner fills reads as set by the user
+    scenario = scenario.model_validate({**scenario.model_dump(mode="python", exclude_unset=True),
                                         "tracker": {"kind": "ncc"},
                                         "clock": {"mode": "realtime", "cycles_per_frame": 1, "duration": 15.0},
                                         "injections": [], "output": {"video": False}})

@@ -74,13 +74,13 @@ def test_an_occlusion_hides_the_tip():
     assert visible - hidden > 30.0
 
 
-@pytest.mark.parametrize("index", [1, 6], ids=["linear", "convex"])
-def test_hard_test_plans_render_with_the_exporters_factory(index):
+@pytest.mark.parametrize("kind", ["linear", "convex"])
+def test_hard_test_plans_render_with_the_exporters_factory(kind):
     from needle.drivers.sim.dataset_export import hard_test_preset, make_renderer
     from needle.drivers.sim.sequences import frames, plan
 
-    sequence = plan(hard_test_preset(0).setups[index])
-    assert sequence.world.image.probe.kind == ("linear" if index == 1 else "convex")
+    sequence = plan(next(setup for setup in hard_test_preset(0).setups if setup.probe == kind))
+    assert sequence.world.image.probe.kind == kind
     for world, _ in frames(sequence, 1):
         renderer = make_renderer("physics", sequence, world)
         image = renderer.render(world.snapshot())
