@@ -14,6 +14,7 @@ evaluation) or `physics` (drivers/sim/physics, evaluation only).
 from __future__ import annotations
 
 import csv
+import fnmatch
 import itertools
 import math
 from concurrent.futures import ProcessPoolExecutor
@@ -204,9 +205,10 @@ def split_balanced(items: Seq[tuple[str, tuple]], fractions: dict[str, float], s
 
 def export_dataset(preset: ExportPreset, root: Path, seed: int = 0, workers: int = 1,
                    show_progress: bool = True, split: str | None = None, max_frames: int | None = None,
-                   renderer: RendererKind = "fast") -> dict:
+                   renderer: RendererKind = "fast", sequences: str | None = None) -> dict:
     """Export every sequence of the preset under root (which must exist and be empty).
     `split`: export only that split's sequences (the split is the same as for the whole preset);
+    `sequences`: only those whose name matches this shell pattern (splits as for the whole preset);
     `max_frames`: only the first N raw frames of each sequence (e.g. a full-rate evaluation window)."""
     from tqdm import tqdm
 
@@ -226,6 +228,14 @@ def export_dataset(preset: ExportPreset, root: Path, seed: int = 0, workers: int
         chosen = set(splits[split])
         plans = [p for p in plans if p.setup.name in chosen]
         splits = {split: [n for n in splits[split]]}
+    if sequences is not None:
+        plans = [p for p in plans if fnmatch.fnmatchcase(p.setup.name, sequences)]
+        if not plans:
+            raise UserError(f"--sequences {sequences!r} matches no sequence of preset {preset.name}; names look "
+                            f"like {preset.setups[0].name}")
+        chosen = {p.setup.name for p in plans}
+        splits = {name: [n for n in names if n in chosen] for name, names in splits.items()}
+        splits = {name: names for name, names in splits.items() if names}
     counts = [p.frame_count if max_frames is None else min(max_frames, p.frame_count) for p in plans]
     results = []
     with tqdm(total=sum(counts), unit="frame", desc=f"synth {preset.name}", disable=not show_progress,

@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="store every K-th frame's image (the full-rate trajectory is always kept)")
     parser.add_argument("--split", default=None, choices=("train", "val", "test"),
                         help="export only this split's sequences (the same split as the whole preset's)")
+    parser.add_argument("--sequences", default=None, metavar="GLOB",
+                        help="export only the sequences whose name matches this shell pattern, e.g. '*_50deg_*' "
+                             "(splits stay those of the whole preset)")
     parser.add_argument("--max-frames", type=int, default=None, metavar="N",
                         help="only the first N raw frames of each sequence (e.g. a full-rate test window)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -66,11 +69,16 @@ def main(args: argparse.Namespace) -> int:
     if args.frame_step is not None:
         from dataclasses import replace
         preset = replace(preset, frame_step=args.frame_step)
+    if args.sequences is not None:
+        from fnmatch import fnmatchcase
+        if not any(fnmatchcase(setup.name, args.sequences) for setup in preset.setups):
+            raise UserError(f"--sequences {args.sequences!r} matches no sequence of preset {preset.name}; names "
+                            f"look like {preset.setups[0].name}")
     out = prepare_out(args.out)
     started = time.perf_counter()
     summary = export_dataset(preset, out, seed=args.seed, workers=args.workers,
                              show_progress=not (args.no_progress or args.json), split=args.split,
-                             max_frames=args.max_frames, renderer=args.renderer)
+                             max_frames=args.max_frames, renderer=args.renderer, sequences=args.sequences)
     summary["seconds"] = round(time.perf_counter() - started, 2)
     summary["out"] = str(out)
     if args.preview:

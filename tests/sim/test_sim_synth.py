@@ -152,3 +152,20 @@ def test_one_split_and_a_frame_window_can_be_exported(tmp_path):
         assert len(sequence) == 10
         full = load_dataset(whole / sequence.name)[0]
         assert (sequence.boxes == full.boxes[:10]).all()   # the same sequence, cut to its first frames
+
+
+def test_sequences_pattern_exports_only_the_matching_sequences_with_the_presets_splits(tmp_path, quick_root, capsys):
+    out = tmp_path / "phantom"
+    assert main(["synth", "--preset", "quick", "--out", str(out), "--no-progress", "--seed", "3",
+                 "--sequences", "phantom_*", "--max-frames", "3"]) == 0
+    names = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert names == sorted(n for n in (p.name for p in quick_root.iterdir() if p.is_dir()) if n.startswith("phantom_"))
+    for split in ("train", "val", "test"):          # each exported sequence keeps the split it has in the whole preset
+        full = quick_root / f"{split}.txt"
+        part = out / f"{split}.txt"
+        expected = [n for n in full.read_text().split() if n.startswith("phantom_")] if full.exists() else []
+        assert (part.read_text().split() if part.exists() else []) == expected
+    capsys.readouterr()
+    assert main(["synth", "--preset", "quick", "--out", str(tmp_path / "none"), "--no-progress",
+                 "--sequences", "liver_*"]) != 0
+    assert "matches no sequence" in capsys.readouterr().err and not (tmp_path / "none").exists()
