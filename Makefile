@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test bench baselines ablation clean-venv
+.PHONY: setup run test bench baselines ablation test-sets clean-venv
 
 DATA ?= data/paper
 VARIANTS ?= baseline v1 v2 v3 v4 v5 v6 v7
@@ -49,6 +49,16 @@ ablation: $(STAMP)
 	done
 	$(BIN)/needle synth --preset paper --split test --frame-step 1 --max-frames 300 --out data/paper_test_300
 	$(BIN)/needle eval --data data/paper_test_300 --ablation runs/ablation-checkpoints --out results/ablation
+
+# The test sets that separate trackers: the hard test set from the fast renderer (~5 min) and from the
+# physically based renderer (evaluation only; ~3 CPU-hours for all 18 insertions, so PHYSICS_SEQUENCES
+# picks a subset: the default is the six 50-degree insertions, ~4,000 frames). One numba thread per
+# export worker, or the workers' thread pools oversubscribe the cores.
+PHYSICS_SEQUENCES ?= *_50deg_*
+test-sets: $(STAMP)
+	$(BIN)/needle synth --preset hard-test --out data/hard_test_fast
+	NUMBA_NUM_THREADS=1 $(BIN)/needle synth --preset hard-test --renderer physics --workers 2 \
+	  --sequences '$(PHYSICS_SEQUENCES)' --out data/hard_test_physics
 
 clean-venv:
 	rm -rf $(VENV)
