@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-batch", type=int, default=16, metavar="B",
                         help="batch size of the timed training step (lite; the paper preset uses 2)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help="the tracker's CPU threads, torch and the numba scan (default: TrackerConfig's, 1); "
+                        help="the tracker's CPU threads, torch and the numba scan (default: TrackerConfig's, 2 where the machine has 2 cores); "
                              "the other of 1 / 2 is measured in the same run")
 
 

@@ -34,6 +34,7 @@ pass. It costs up to `redetect_candidates` forward passes on the frames where it
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 from typing import Optional
@@ -66,9 +67,11 @@ class TrackerConfig(StrictModel):
     max_search_px: float = Field(1024.0, gt=0)
     device: str = "auto"                          # "auto": CUDA when present, else CPU (DESIGN.md §7)
     # CPU threads of the tracker's own forward passes, torch intra-op and the numba scan together
-    # (perception/threads.py; restored afterwards; None = leave both as they are). 1 by default: the
-    # closed loop runs estimator, MPC and simulator beside the tracker on a 2-core machine.
-    threads: Optional[int] = Field(1, ge=1)
+    # (perception/threads.py; restored afterwards; None = leave both as they are). Two where the machine
+    # has them: the scan is most of a lite frame and splits well over two cores, and with idle OpenMP
+    # workers sleeping two threads are faster than one. The closed loop asks for 1 (scenarios/trackers.py):
+    # there the estimator, MPC, simulator and drives share the cores with the tracker.
+    threads: Optional[int] = Field(default_factory=lambda: min(2, os.cpu_count() or 1), ge=1)
     # A frame is "low" below this CALIBRATED confidence: the estimated probability that the tip is within
     # the checkpoint calibration's correctness radius (1 mm). A checkpoint without calibration compares
     # its raw score with it (and the tracker warns at load).

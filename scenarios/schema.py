@@ -50,7 +50,7 @@ class TrackerSection(StrictModel):
     checkpoint: Optional[Path] = Field(None, description="default: the shipped model")
     latency: float = Field(0.03, ge=0, le=1,
                            description="sim clock: modelled tracker compute time, s (real time: measured)")
-    threads: Optional[int] = Field(None, ge=1, description="torch threads for the tracker")
+    threads: Optional[int] = Field(None, ge=1, description="CPU threads of the tracker, torch and the numba scan (default 1: the loop shares the cores)")
     recentre_when_lost: bool = Field(True, description="re-centre the tracker's search on the estimate when lost")
     simulated: SimulatedTrackerConfig = Field(default_factory=SimulatedTrackerConfig)
 

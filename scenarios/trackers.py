@@ -85,5 +85,6 @@ def build_image_tracker(section) -> ImageTracker:
         return ImageTracker(NCCTracker(), "ncc")
     from needle.perception.tracker import Tracker, TrackerConfig
 
-    config = TrackerConfig(threads=section.threads) if section.threads else None
+    # one thread unless the scenario says otherwise: the loop's other work shares the cores with the tracker
+    config = TrackerConfig(threads=section.threads or 1)
     return ImageTracker(Tracker.from_checkpoint(image_tracker_checkpoint(section), config), "mambaxctrack")
