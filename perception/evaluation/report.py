@@ -16,7 +16,7 @@ CASE_TITLES = {"in_plane_static": "In-plane (static)", "in_plane_moving": "In-pl
 
 
 def to_json(results: dict[str, TrackerResult], info: dict, settings: dict[str, dict] | None = None) -> dict:
-    """Fractions (0..1) and mm, as DESIGN.md §5 asks; per-frame arrays left out. `settings`: per tracker,
+    """Fractions (0..1) and mm (printed tables show percent); per-frame arrays left out. `settings`: per tracker,
     how it was run (coasting, re-detection, calibration, checkpoint)."""
     payload = {"info": info, "trackers": {}}
     for name, result in results.items():
