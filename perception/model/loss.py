@@ -35,8 +35,10 @@ def giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def tracking_loss(maps: dict[str, torch.Tensor], targets: dict[str, torch.Tensor], search_size: int,
                   visible: torch.Tensor | None = None, focal_weight: float = 1.0, giou_weight: float = 2.0,
-                  l1_weight: float = 5.0, box_on_invisible: bool = False) -> dict[str, torch.Tensor]:
-    """`targets` from prediction_head.head_targets (same boxes, same search_size)."""
+                  l1_weight: float = 5.0, box_on_invisible: bool = False,
+                  box_mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """`targets` from prediction_head.head_targets (same boxes, same search_size). `box_mask` (B,)
+    bool, where given, also drops the box terms of samples whose crop misses the tip on purpose."""
     batch = maps["score"].shape[0]
     focal = focal_loss(maps["score"], targets["score"])
     visible = torch.ones(batch, dtype=torch.bool, device=maps["score"].device) if visible is None else visible.bool()
@@ -54,6 +56,8 @@ def tracking_loss(maps: dict[str, torch.Tensor], targets: dict[str, torch.Tensor
     t_wh = targets["size"] * search_size
     target_box = torch.cat([t_centre - t_wh / 2, t_wh], dim=1)
     weight = torch.ones_like(size[:, 0]) if box_on_invisible else visible.to(size.dtype)
+    if box_mask is not None:
+        weight = weight * box_mask.to(size.dtype)
     count = weight.sum().clamp(min=1.0)
     l1 = (((size - targets["size"]).abs().sum(1) + (offset - targets["offset"]).abs().sum(1)) * weight).sum() / count
     giou_loss = ((1 - giou(predicted, target_box)) * weight).sum() / count

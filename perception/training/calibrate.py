@@ -13,7 +13,6 @@ separately as well as pooled.
 """
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable
@@ -26,6 +25,7 @@ from needle.perception.datasets.got10k import Sequence
 from needle.perception.evaluation.runner import frames_of
 from needle.perception.model.motion import descriptor_from_boxes
 from needle.perception.tracker import Tracker, TrackerConfig, uses_motion
+from needle.perception.training.samples import displaced_centre, shaft_direction
 
 STREAMING, PROBE = 0, 1
 KINDS = {"streaming": STREAMING, "probe": PROBE}
@@ -56,13 +56,6 @@ def _bare_config(threads: int | None) -> TrackerConfig:
     return TrackerConfig(coast=False, redetect=False, threads=threads)
 
 
-def _shaft_direction(sequence: Sequence) -> np.ndarray | None:
-    """Distal direction from the true trajectory (first to last tip), None for a tip that hardly moves."""
-    travel = sequence.raw_boxes[-1, :2] - sequence.raw_boxes[0, :2]
-    length = float(np.linalg.norm(travel))
-    return travel / length if length > 5.0 else None
-
-
 def collect_samples(model, sequences: list[Sequence], probe_every: int = 2, seed: int = 0,
                     within_mm: float = CORRECT_WITHIN_MM, max_frames: int | None = None,
                     threads: int | None = 1, progress: Callable[[str], None] | None = None) -> CalibrationSamples:
@@ -77,7 +70,7 @@ def collect_samples(model, sequences: list[Sequence], probe_every: int = 2, seed
         samples.sequences.append(sequence.name)
         tracker = Tracker(model, _bare_config(threads), IDENTITY)
         stream = not (needs_every_frame and sequence.frame_step > 1)
-        shaft = _shaft_direction(sequence)
+        shaft = shaft_direction(sequence)
         spacing = sequence.mm_per_px
         for index, frame in enumerate(frames_of(sequence)):
             if max_frames is not None and index >= max_frames:
@@ -91,7 +84,8 @@ def collect_samples(model, sequences: list[Sequence], probe_every: int = 2, seed
                 history = sequence.raw_boxes[max(0, raw_frame - model.config.motion_length - 1): raw_frame]
                 motion = descriptor_from_boxes(history, model.config.motion_length, model.config.motion) \
                     if model.config.motion_tokens else None
-                centre = _probe_centre(truth, tracker.search_side, shaft, rng)
+                truth_centre = (truth[0] + truth[2] / 2, truth[1] + truth[3] / 2)
+                centre = displaced_centre(truth_centre, tracker.search_side, shaft, rng, (0.0, 1.0))
                 box, raw = tracker.locate(frame.image, centre, motion)
                 samples.add(raw, correct_frames([box], [truth], spacing, within_mm)[0], PROBE)
             if stream:
@@ -99,17 +93,6 @@ def collect_samples(model, sequences: list[Sequence], probe_every: int = 2, seed
                 samples.add(observation.raw_confidence,
                             correct_frames([observation.box], [truth], spacing, within_mm)[0], STREAMING)
     return samples
-
-
-def _probe_centre(truth, side: float, shaft: np.ndarray | None, rng: np.random.Generator) -> tuple[float, float]:
-    distance = float(rng.uniform(0.0, 1.0)) * side
-    if shaft is not None and rng.random() < 0.5:
-        direction = -shaft                                  # back along the shaft
-    else:
-        angle = rng.uniform(0, 2 * math.pi)
-        direction = np.array([math.cos(angle), math.sin(angle)])
-    cx, cy = truth[0] + truth[2] / 2, truth[1] + truth[3] / 2
-    return float(cx + distance * direction[0]), float(cy + distance * direction[1])
 
 
 def calibration_figures(samples: CalibrationSamples, calibration: Calibration, bins: int = 10) -> dict:

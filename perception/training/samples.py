@@ -8,11 +8,16 @@ frame of each video). Each sample has
   it), with the paper's augmentations: position shifting, scaling and blur;
 - the motion descriptor: the preceding T raw frames' top-left displacements (the full-rate
   trajectory, not the sampled frames), with Gaussian noise, through the tracker's own MotionQueue code;
-- the target box in search-crop pixels and the visibility flag (absence.label).
+- the target box in search-crop pixels and the visibility flag (absence.label);
+- optional robustness augmentations (off in the presets, on in the `randomised` experiment):
+  photometric jitter of the search crop (gain, gamma, additive noise: another scanner's display), and
+  absent samples, a search crop centred away from the tip (half of them back along the shaft, where a
+  tracker that lost the tip tends to sit) whose target is "no tip here" (`present` False).
 Randomness comes from (seed, epoch, index), so a run is reproducible with any number of workers.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -33,6 +38,14 @@ class AugmentConfig(StrictModel):
     blur_probability: float = Field(0.3, ge=0, le=1)
     blur_sigma_max: float = Field(1.5, ge=0, le=5, description="px")
     motion_noise_px: float = Field(0.5, ge=0, le=10, description="SD of noise on the history's corners, px")
+    gain_log_range: float = Field(0.0, ge=0, le=1, description="search crop's contrast scaled by exp(U(-r, r))")
+    gamma_log_range: float = Field(0.0, ge=0, le=1, description="search crop's gamma exp(U(-r, r))")
+    noise_probability: float = Field(0.0, ge=0, le=1, description="chance of additive Gaussian noise")
+    noise_sigma_max: float = Field(8.0, ge=0, le=64, description="its SD ~ U(0, max), grey levels")
+    absent_probability: float = Field(0.0, ge=0, le=1, description="chance of a crop that misses the tip")
+    # Beyond the square crop's corner (0.71 sides) plus a box: the tip is outside whatever the direction.
+    absent_distance: tuple[float, float] = Field((0.8, 1.4), description="its centre's distance from the tip, "
+                                                 "in search sides")
 
 
 @dataclass(frozen=True)
@@ -40,6 +53,39 @@ class SampleRef:
     sequence: int
     stored: int   # stored-image index
     raw: int      # raw frame index
+
+
+def shaft_direction(sequence: Sequence) -> np.ndarray | None:
+    """Distal direction from the true trajectory (first to last tip), None for a tip that hardly moves."""
+    travel = sequence.raw_boxes[-1, :2] - sequence.raw_boxes[0, :2]
+    length = float(np.linalg.norm(travel))
+    return travel / length if length > 5.0 else None
+
+
+def displaced_centre(centre, side: float, shaft: np.ndarray | None, rng: np.random.Generator,
+                     distance: tuple[float, float]) -> tuple[float, float]:
+    """A search centre `distance` search sides (uniform in the range) from `centre`: half of the time
+    back along the shaft (where a tracker that lost the tip sits), otherwise in a random direction."""
+    length = float(rng.uniform(*distance)) * side
+    if shaft is not None and rng.random() < 0.5:
+        direction = -shaft
+    else:
+        angle = rng.uniform(0, 2 * math.pi)
+        direction = np.array([math.cos(angle), math.sin(angle)])
+    return float(centre[0] + length * direction[0]), float(centre[1] + length * direction[1])
+
+
+def photometric(search: np.ndarray, aug: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """Contrast, gamma and noise jitter of a uint8 crop (identity when the ranges are 0)."""
+    if aug.gain_log_range == 0 and aug.gamma_log_range == 0 and aug.noise_probability == 0:
+        return search
+    values = search.astype(np.float32) / 255.0
+    gain = float(np.exp(rng.uniform(-aug.gain_log_range, aug.gain_log_range)))
+    gamma = float(np.exp(rng.uniform(-aug.gamma_log_range, aug.gamma_log_range)))
+    values = np.clip(values * gain, 0.0, 1.0) ** gamma * 255.0
+    if rng.random() < aug.noise_probability:
+        values = values + rng.normal(0.0, rng.uniform(0.0, aug.noise_sigma_max), values.shape)
+    return np.clip(values, 0, 255).astype(np.uint8)
 
 
 def sample_refs(sequences: list[Sequence], sample_every: int) -> list[SampleRef]:
@@ -92,14 +138,21 @@ class TrackingSamples(torch.utils.data.Dataset):
         history = raw_boxes[max(0, ref.raw - self.model.motion_length - 1): ref.raw].copy()
         image = sequence.load_image(ref.stored)
         aug = self.augment
+        present = True
         if aug is not None:
             side *= float(np.exp(rng.uniform(-aug.scale_log_range, aug.scale_log_range)))
-            centre = centre + rng.uniform(-aug.shift_fraction, aug.shift_fraction, 2) * side
+            if rng.random() < aug.absent_probability:
+                present = False
+                centre = np.array(displaced_centre(centre, side, shaft_direction(sequence), rng, aug.absent_distance))
+            else:
+                centre = centre + rng.uniform(-aug.shift_fraction, aug.shift_fraction, 2) * side
             if aug.motion_noise_px > 0:
                 history[:, :2] += rng.normal(0.0, aug.motion_noise_px, (len(history), 2))
         search = crop(image, tuple(centre), side, self.model.search_size)
         if aug is not None and rng.random() < aug.blur_probability:
             search = cv2.GaussianBlur(search, (0, 0), float(rng.uniform(0.3, aug.blur_sigma_max)))
+        if aug is not None:
+            search = photometric(search, aug, rng)
         box = np.asarray(box_to_crop(raw_boxes[ref.raw], tuple(centre), side, self.model.search_size),
                          dtype=np.float32)
         motion = descriptor_from_boxes(history, self.model.motion_length, self.model.motion) \
@@ -110,5 +163,6 @@ class TrackingSamples(torch.utils.data.Dataset):
             "motion": torch.from_numpy(np.ascontiguousarray(motion, dtype=np.float32)),
             "box": torch.from_numpy(box),
             "visible": torch.tensor(not bool(sequence.raw_absent[ref.raw])),
+            "present": torch.tensor(present),   # False: the crop misses the tip on purpose
             "scale": torch.tensor(side / self.model.search_size, dtype=torch.float32),   # image px per search px
         }

@@ -114,9 +114,11 @@ def _forward(model, batch: dict, model_config: ModelConfig):
 
 def _loss(maps: dict, batch: dict, model_config: ModelConfig) -> torch.Tensor:
     side = maps["score"].shape[-1]
-    targets = head_targets(batch["box"], model_config.search_size, side, visible=batch["visible"])
+    present = batch.get("present")
+    seen = batch["visible"] if present is None else batch["visible"] & present
+    targets = head_targets(batch["box"], model_config.search_size, side, visible=seen)
     return tracking_loss(maps, targets, model_config.search_size, visible=batch["visible"],
-                         box_on_invisible=True)["total"]
+                         box_on_invisible=True, box_mask=present)["total"]
 
 
 def validate_epoch(model, loader, model_config: ModelConfig, device) -> dict:
@@ -132,7 +134,9 @@ def validate_epoch(model, loader, model_config: ModelConfig, device) -> dict:
             loss = _loss(maps, batch, model_config)
             boxes, _ = decode(maps, model_config.search_size)
             centre_error = torch.linalg.norm((boxes[:, :2] + boxes[:, 2:] / 2) - (batch["box"][:, :2] + batch["box"][:, 2:] / 2), dim=1)
-            errors.append((centre_error * batch["scale"]).cpu())
+            present = batch.get("present")
+            keep = slice(None) if present is None else present   # absent crops have no centre to find
+            errors.append((centre_error * batch["scale"])[keep].cpu())
             losses.append(float(loss))
             weights.append(len(batch["box"]))
     model.train()
