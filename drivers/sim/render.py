@@ -381,6 +381,12 @@ class _PreparedStructures:
             self.tracks.append((track, points, texture))
 
 
+def smooth_columns(block: np.ndarray) -> np.ndarray:
+    """[1/4, 1/2, 1/4] smoothing across columns with zero padding, same length as `block` even for a
+    needle crossing fewer than 3 columns (np.convolve's 'same' returns max(n, 3) values there)."""
+    return np.convolve(np.pad(block, 1), [0.25, 0.5, 0.25], mode="valid")
+
+
 class _StructureLayer:
     """The tissue-fixed structures of one scene on the beam grid."""
 
@@ -630,7 +636,7 @@ class _NeedleLayer:
         block = np.zeros(ncols)
         np.minimum.at(start, cols, v + self.wall_px)
         np.maximum.at(block, cols, strength * in_beam)
-        block = np.convolve(block, [0.25, 0.5, 0.25], mode="same")
+        block = smooth_columns(block)
         if not block.any():
             return
         rows = np.arange(self.r0, self.height, dtype=np.float32)[:, None]

@@ -171,3 +171,15 @@ def test_tissue_motion_moves_the_speckle_like_the_opposite_probe_motion(phantom_
     tissue_moved = dataclasses.replace(scene, tissue_offset=(-shift, 0.0, 0.0))
     probe_moved = dataclasses.replace(scene, probe=ProbePose(shift, 0.0, 0.0))
     np.testing.assert_array_equal(phantom_renderer.render(tissue_moved), phantom_renderer.render(probe_moved))
+
+
+def test_shadow_smoothing_keeps_the_column_count_for_a_needle_two_columns_wide():
+    # a needle entering at the frame's edge crosses 1-2 columns; the shadow must not break the export
+    from needle.drivers.sim.render import smooth_columns
+
+    for n in (1, 2, 3, 7):
+        block = np.arange(1, n + 1, dtype=float)
+        smoothed = smooth_columns(block)
+        assert smoothed.shape == (n,)
+        if n >= 3:
+            assert np.allclose(smoothed, np.convolve(block, [0.25, 0.5, 0.25], mode="same"))
