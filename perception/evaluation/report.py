@@ -8,7 +8,7 @@ import numpy as np
 
 from needle.perception.evaluation.metrics import IOU_THRESHOLDS, PRECISION_THRESHOLDS_PX, Scores
 from needle.perception.evaluation.predictions import write_text_atomic
-from needle.perception.evaluation.runner import TrackerResult
+from needle.perception.evaluation.runner import REACQUISITION_FRAMES, TrackerResult
 
 CASES = ("in_plane_static", "in_plane_moving", "out_of_plane")
 CASE_TITLES = {"in_plane_static": "In-plane (static)", "in_plane_moving": "In-plane (moving)",
@@ -27,6 +27,7 @@ def to_json(results: dict[str, TrackerResult], info: dict, settings: dict[str, d
             "overall_pooled": result.overall_pooled.summary(),
             "tip_error_mm_sequence_mean": _sequence_mean_mm(result),
             "invisible": result.invisible.summary(),
+            "reacquisition": result.reacquisition.summary() if result.reacquisition else None,
             "per_medium": {k: v.summary() for k, v in result.per_medium.items()},
             "per_category": {k: v.summary() for k, v in result.per_category.items()},
             "per_sequence": {k: v.summary() for k, v in result.per_sequence.items()},
@@ -127,7 +128,14 @@ def table_invisible(results: dict[str, TrackerResult]) -> str:
     header = ["Method", "frames", "AUC", "Pn", "P", "tip error (mm)"]
     rows = [[name, str(r.invisible.frames), _pct(r.invisible.auc), _pct(r.invisible.norm_precision),
              _pct(r.invisible.precision), _mm(r.invisible)] for name, r in results.items()]
-    return "Tip-invisible frames (absence.label = 1), every figure pooled over those frames\n" + _table(header, rows)
+    text = "Tip-invisible frames (absence.label = 1), every figure pooled over those frames\n" + _table(header, rows)
+    if any(r.reacquisition is not None for r in results.values()):
+        rows = [[name, str(r.reacquisition.frames), _pct(r.reacquisition.auc), _pct(r.reacquisition.norm_precision),
+                 _pct(r.reacquisition.precision), _mm(r.reacquisition)]
+                for name, r in results.items() if r.reacquisition is not None]
+        text += (f"\n\nRe-acquisition frames (the first {REACQUISITION_FRAMES} visible frames after each invisible "
+                 "stretch), pooled over those frames\n" + _table(header, rows))
+    return text
 
 
 def table_aggregation(results: dict[str, TrackerResult]) -> str:

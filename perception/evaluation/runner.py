@@ -48,6 +48,7 @@ class TrackerResult:
     per_category: dict[str, Scores] = field(default_factory=dict)
     per_medium: dict[str, Scores] = field(default_factory=dict)
     invisible: Scores | None = None
+    reacquisition: Scores | None = None      # visible frames just after an invisible stretch
     reliability: Reliability | None = None
     statuses: dict[str, int] = field(default_factory=dict)   # scored frames per status, when reported
 
@@ -104,6 +105,20 @@ def _optional_float(value) -> float:
     return float("nan") if value is None else float(value)
 
 
+REACQUISITION_FRAMES = 30
+
+
+def reacquisition_mask(absent: np.ndarray, frames: int = REACQUISITION_FRAMES) -> np.ndarray:
+    """The first `frames` frames after each tip-invisible stretch ends (visible frames only): where a
+    tracker must find the tip again."""
+    absent = np.asarray(absent, dtype=bool)
+    mask = np.zeros(len(absent), dtype=bool)
+    ends = np.flatnonzero(absent[:-1] & ~absent[1:]) + 1    # first visible frame after a stretch
+    for end in ends:
+        mask[end:end + frames] = True
+    return mask & ~absent
+
+
 def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence],
                grouping: Grouping | None = None, correct_within_mm: float = CORRECT_WITHIN_MM) -> TrackerResult:
     grouping = grouping or resolve_groups(list(sequences.values()))
@@ -113,7 +128,7 @@ def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence
         result.statuses = dict(Counter(status for run in runs for status in run.statuses[1:]))
     by_category: dict[str, list[Scores]] = {}
     by_medium: dict[str, list[Scores]] = {}
-    invisible = []
+    invisible, reacquisition = [], []
     for run in runs:
         sequence = sequences[run.sequence]
         scored = np.ones(len(sequence), dtype=bool)
@@ -124,12 +139,15 @@ def score_runs(name: str, runs: list[SequenceRun], sequences: dict[str, Sequence
         by_category.setdefault(f"{medium}/{case}", []).append(scores)
         by_medium.setdefault(medium, []).append(scores)
         invisible.append(score(run.boxes, sequence.boxes, sequence.mm_per_px, mask=scored & sequence.absent))
+        reacquisition.append(score(run.boxes, sequence.boxes, sequence.mm_per_px,
+                                   mask=scored & reacquisition_mask(sequence.absent)))
     result.overall = mean_scores(list(result.per_sequence.values()))
     result.overall_pooled = mean_scores(list(result.per_sequence.values()), by_frames=True)
     result.per_category = {k: mean_scores(v) for k, v in sorted(by_category.items())}
     result.per_medium = {k: mean_scores(v) for k, v in sorted(by_medium.items())}
     # Few sequences have invisible frames, so that subset pools frames rather than averaging videos.
     result.invisible = mean_scores(invisible, by_frames=True)
+    result.reacquisition = mean_scores(reacquisition, by_frames=True)
     return result
 
 

@@ -67,3 +67,20 @@ def test_eval_prints_the_grouping_line_once_and_records_it(tmp_path, capsys):
     ncc = metrics["trackers"]["ncc"]
     assert set(ncc["per_medium"]) == {"phantom", "tissue"}
     assert set(ncc["per_category"]) == {"phantom/all", "tissue/all"}
+
+
+def test_reacquisition_mask_takes_the_visible_frames_after_each_invisible_stretch():
+    import numpy as np
+
+    from needle.perception.evaluation.runner import reacquisition_mask
+
+    absent = np.zeros(100, dtype=bool)
+    absent[10:20] = True          # a stretch ending at frame 20
+    absent[40:45] = True          # another, with a third starting 10 frames after it ends
+    absent[55:60] = True
+    mask = reacquisition_mask(absent, frames=30)
+    assert not mask[:20].any() and mask[20:40].all()
+    assert not mask[40:45].any() and mask[45:55].all() and not mask[55:60].any() and mask[60:90].all()
+    assert not mask[90:].any()
+    assert not reacquisition_mask(np.zeros(10, dtype=bool)).any()
+    assert not reacquisition_mask(np.ones(10, dtype=bool)).any()   # never visible again
