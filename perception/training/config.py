@@ -18,6 +18,8 @@ class TrainConfig(StrictModel):
     preset: Literal["paper", "lite", "custom"] = "custom"
     model_preset: Literal["paper", "lite"] = "lite"
     variant: str = Field("baseline", description="ablation variant: baseline, v1 .. v7")
+    xcorr_scan: Optional[Literal["global", "per_submap"]] = Field(
+        None, description="SSMX-Corr layout override (default: the model preset's, the paper's global scan)")
     epochs: int = Field(350, ge=1)
     batch_size: int = Field(32, ge=1)
     lr: float = Field(3e-4, gt=0)

@@ -188,6 +188,12 @@ def plot_curves(history: History, path: Path) -> None:
     plt.close(figure)
 
 
+def model_config_of(config: TrainConfig) -> ModelConfig:
+    """The model a recipe trains: its preset and variant, with the recipe's layout override."""
+    overrides = {"xcorr_scan": config.xcorr_scan} if config.xcorr_scan else {}
+    return preset(config.model_preset, config.variant, **overrides)
+
+
 def train(config: TrainConfig, data: Path, out: Path, seed: int = 0, resume: Path | None = None,
           show_progress: bool = True) -> dict:
     """Train; returns the final epoch's figures. Writes last.pt (resumable state), model.pt (the best
@@ -199,7 +205,7 @@ def train(config: TrainConfig, data: Path, out: Path, seed: int = 0, resume: Pat
     device = torch.device(f"cuda:{info.local_rank}" if torch.cuda.is_available() else "cpu")
     train_sequences = load_dataset(data, "train") if (Path(data) / "train.txt").is_file() else load_dataset(data)
     val_sequences = load_dataset(data, "val") if (Path(data) / "val.txt").is_file() else []
-    model_config = preset(config.model_preset, config.variant)
+    model_config = model_config_of(config)
     torch.manual_seed(seed)        # identical initial weights on every rank
     model = build_model(model_config).to(device)
     optimizer = torch.optim.AdamW(_param_groups(model, config), weight_decay=config.weight_decay)

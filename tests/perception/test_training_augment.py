@@ -72,3 +72,10 @@ def test_photometric_jitter_is_identity_when_off_and_keeps_the_layout_when_on():
 def test_experiment_recipes_validate(name):
     config = train_config(str(EXPERIMENTS / name))
     assert config.preset == "lite" and config.threads == 1
+
+
+def test_the_per_submap_experiment_trains_the_old_layout_and_the_others_the_global_scan():
+    from needle.perception.training.trainer import model_config_of
+
+    assert model_config_of(train_config(str(EXPERIMENTS / "randomised-per-submap.toml"))).xcorr_scan == "per_submap"
+    assert model_config_of(train_config(str(EXPERIMENTS / "randomised-robust.toml"))).xcorr_scan == "global"
