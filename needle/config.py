@@ -19,7 +19,8 @@ M = TypeVar("M", bound=BaseModel)
 class StrictModel(BaseModel):
     """Base for every configuration section: frozen, no unknown keys, validated defaults."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # NaN and infinity are never a setting: NaN passes every bound check (all comparisons are false)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
     @field_validator("*", mode="before")
     @classmethod
@@ -47,6 +48,9 @@ def _describe(error: dict[str, Any]) -> str:
                  "less_than": "< ", "less_than_equal": "<= "}[kind]
         limit = next(iter(ctx.values()), "?")
         return f"key '{key}': got {error.get('input')!r}, allowed: {bound}{limit}"
+    if kind == "value_error":
+        # a validator's own message says what is wrong; the input may be a whole table
+        return f"key '{key}': {error['msg'].removeprefix('Value error, ')}"
     return f"key '{key}': {error['msg']} (got {error.get('input')!r})"
 
 

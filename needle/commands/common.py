@@ -28,8 +28,46 @@ def add_config(parser: argparse.ArgumentParser, help_text: str = "a TOML configu
     parser.add_argument("--config", type=Path, default=None, metavar="FILE", help=help_text)
 
 
+SEED_MAX = 2**32 - 1     # numpy's seed range
+
+
+def bounded_int(low: int, high: int | None = None):
+    """An argparse type: an integer in [low, high]; anything else is argparse's one-line usage error."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"{value} is outside {low} to {high if high is not None else 'any'}")
+        return value
+    parse.__name__ = "integer"          # argparse names the type in its message
+    return parse
+
+
 def add_seed(parser: argparse.ArgumentParser, default: int = 0) -> None:
-    parser.add_argument("--seed", type=int, default=default, metavar="N", help=f"random seed (default {default})")
+    parser.add_argument("--seed", type=bounded_int(0, SEED_MAX), default=default, metavar="N",
+                        help=f"random seed, 0 to {SEED_MAX} (default {default})")
+
+
+def check_device(name: str) -> str:
+    """A torch device name this machine has: auto, cpu, cuda or cuda:N (refused when torch has no CUDA
+    or no such GPU), so that a typo or a CPU-only torch is one line, not torch's traceback."""
+    import re
+
+    if name in ("auto", "cpu"):
+        return name
+    if not re.fullmatch(r"cuda(:\d+)?", name):
+        raise UserError(f"--device {name}: unknown device (use auto, cpu, cuda or cuda:N)")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UserError(f"--device {name}: this torch ({torch.__version__}) sees no CUDA GPU; "
+                        "use --device cpu (or auto)")
+    index = int(name.partition(":")[2] or 0)
+    if index >= torch.cuda.device_count():
+        raise UserError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    return name
 
 
 def add_json(parser: argparse.ArgumentParser) -> None:

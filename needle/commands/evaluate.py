@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from needle.commands.common import add_checkpoint, add_data, add_json, add_out, emit_json, prepare_out
+from needle.commands.common import add_checkpoint, add_data, add_json, add_out, bounded_int, emit_json, prepare_out
 from needle.errors import UserError
 
 DEFAULT_TRACKERS = ("mambaxctrack", "ncc")
@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="let the learned trackers coast on their recent motion while confidence is low "
                              "(bounded, then 'lost'); off by default so the figures are the model's own. "
                              "metrics.json and the tables record the setting")
-    parser.add_argument("--max-sequences", type=int, default=None, metavar="N", help="evaluate the first N only")
+    parser.add_argument("--max-sequences", type=bounded_int(1), default=None, metavar="N", help="evaluate the first N only")
     add_checkpoint(parser)
     add_out(parser, required=True)
     add_json(parser)
@@ -69,9 +69,9 @@ def tracker_choices(specs: list[str] | None, checkpoint: Path | None, ablation: 
 
 
 def main(args: argparse.Namespace) -> int:
-    from needle.perception.datasets.got10k import load_dataset
+    from needle.perception.datasets.got10k import audit_frames, load_dataset
     from needle.perception.evaluation.grouping import resolve_groups
-    from needle.perception.evaluation.predictions import write_predictions
+    from needle.perception.evaluation.predictions import write_predictions, write_text_atomic
     from needle.perception.evaluation.report import (all_tables, plot_curves, plot_reliability_diagram, to_json,
                                                      write_json)
     from needle.perception.evaluation.runner import evaluate
@@ -83,6 +83,7 @@ def main(args: argparse.Namespace) -> int:
     sequences = load_dataset(args.data, split)
     if args.max_sequences:
         sequences = sequences[: args.max_sequences]
+    audit_frames(sequences)           # every frame file complete, before hours of tracking
     choices = tracker_choices(args.tracker, args.checkpoint, args.ablation, coast=args.coast)
     for choice in choices.values():
         check_frames(choice, sequences)
@@ -109,7 +110,7 @@ def main(args: argparse.Namespace) -> int:
     plot_curves(results, out)
     plot_reliability_diagram(results, out)
     tables = all_tables(results, ablation=args.ablation is not None, settings=settings)
-    (out / "tables.txt").write_text(tables + "\n")
+    write_text_atomic(out / "tables.txt", tables + "\n")
     if args.json:
         emit_json({name: t["overall"] | {"fps": t["fps"], "coast": t["settings"].get("coast"),
                                          "ece": (t["confidence"] or {}).get("ece")}

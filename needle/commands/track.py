@@ -21,8 +21,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from needle.commands.common import add_checkpoint, add_json, add_out, emit_json, prepare_out
+from needle.commands.common import (add_checkpoint, add_json, add_out, bounded_int, check_device, emit_json,
+                                    prepare_out)
 from needle.errors import DataError, UserError
+from needle.perception.evaluation.predictions import write_text_atomic
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv"}
 TRACKERS = ("mambaxctrack", "ncc")
@@ -49,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init-box", metavar="X,Y,W,H", default=None,
                         help="initial tip box in px (required for a video; default for a sequence: its first "
                              "groundtruth.txt line)")
-    parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
+    parser.add_argument("--max-frames", type=bounded_int(1), default=None, metavar="N", help="stop after N frames")
     parser.add_argument("--coast", action="store_true",
                         help="let the learned tracker coast on its recent motion while confidence is low "
                              "(bounded, then 'lost'); off by default")
@@ -65,13 +67,15 @@ def _parse_box(text: str) -> tuple[float, float, float, float]:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != 4 or values[2] <= 0 or values[3] <= 0:
-        raise UserError(f"--init-box {text!r}: expected four numbers X,Y,W,H with W, H > 0")
+    if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[2] <= 0 or values[3] <= 0:
+        raise UserError(f"--init-box {text!r}: expected four finite numbers X,Y,W,H with W, H > 0")
     return values
 
 
 def _open_video(path: Path):
     import cv2
+    from needle.perception.datasets.got10k import require_regular_file
+    require_regular_file(path, "--data video")      # a FIFO would block the reader forever
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         raise DataError(f"--data {path}: cannot open as a video")
@@ -97,7 +101,7 @@ def _choice(args):
         if args.checkpoint or args.random_weights:
             raise UserError("--tracker ncc takes no --checkpoint or --random-weights")
         return ncc_choice()
-    config = TrackerConfig(device=args.device, coast=args.coast)
+    config = TrackerConfig(device=check_device(args.device), coast=args.coast)
     if args.random_weights:
         return random_model_choice(args.random_weights, config)
     return model_choice("mambaxctrack", args.checkpoint, config)
@@ -111,9 +115,10 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--data {data}: not found")
     sequence = None
     if data.is_dir():
-        from needle.perception.datasets.got10k import load_sequence
+        from needle.perception.datasets.got10k import audit_frames, load_sequence
         from needle.perception.evaluation.runner import frames_of
         sequence = load_sequence(data)
+        audit_frames([sequence])
         frames, fps = frames_of(sequence), sequence.fps or 30.0
     elif data.suffix.lower() in VIDEO_SUFFIXES:
         frames, fps = _open_video(data)
@@ -134,7 +139,7 @@ def main(args: argparse.Namespace) -> int:
     errors = _errors(rows, sequence)
     _write(out, rows, errors, sequence)
     summary = _summary(args, choice, rows, errors, out)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if args.json:
         emit_json(summary)
     else:
@@ -193,8 +198,8 @@ def _errors(rows: list[dict], sequence) -> dict | None:
 
 
 def _write(out: Path, rows: list[dict], errors: dict | None, sequence) -> None:
-    (out / "boxes.txt").write_text("".join(",".join(f"{v:.3f}" for v in r["box"]) + "\n" for r in rows))
-    (out / "confidence.txt").write_text("".join(f"{r['confidence']:.4f}\n" for r in rows))
+    write_text_atomic(out / "boxes.txt", "".join(",".join(f"{v:.3f}" for v in r["box"]) + "\n" for r in rows))
+    write_text_atomic(out / "confidence.txt", "".join(f"{r['confidence']:.4f}\n" for r in rows))
     spacing = sequence.mm_per_px if sequence is not None else None
     header = ["frame", "x", "y", "w", "h", "confidence", "raw_confidence", "status"]
     if errors is not None:
@@ -210,7 +215,7 @@ def _write(out: Path, rows: list[dict], errors: dict | None, sequence) -> None:
                 offset = _offset_mm(r["box"], sequence.boxes[index], spacing)
                 cells.append("" if index == 0 else f"{offset:.3f}")
         lines.append(",".join(cells))
-    (out / "track.csv").write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "track.csv", "\n".join(lines) + "\n")
 
 
 def _offset_mm(box, truth, spacing) -> float:

@@ -77,6 +77,36 @@ def group_label(meta: Mapping, dimension: str) -> GroupLabel:
     return GroupLabel(None)
 
 
+def read_frame(path: Path) -> np.ndarray:
+    """One frame file as an H x W uint8 array; a file that is not a complete JPEG/PNG is a DataError."""
+    require_regular_file(path, "frame")
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise DataError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    problem = frame_problem(path, data)
+    image = None if problem else cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise DataError(f"{path}: cannot be read as an image ({problem or 'corrupt image data'})")
+    return image
+
+
+def audit_frames(sequences) -> None:
+    """Check every frame file of `sequences` (header and end marker, no decoding) before a long run
+    starts, and refuse with the count of bad frames rather than stopping at the first mid-way."""
+    bad, total = [], 0
+    for sequence in sequences:
+        for path in sequence.frame_paths:
+            total += 1
+            problem = frame_problem(path)
+            if problem:
+                bad.append((path, problem))
+    if bad:
+        path, problem = bad[0]
+        raise DataError(f"{len(bad)} of {total} frames are unreadable or truncated (first: {path}: {problem}); "
+                        "re-export or remove those sequences")
+
+
 @dataclass(frozen=True)
 class Sequence:
     """One loaded sequence. Arrays are per stored image; `raw_*` are per raw (full-rate) frame."""
@@ -124,9 +154,7 @@ class Sequence:
     def load_image(self, index: int) -> np.ndarray:
         """Stored image `index` (0-based) as an H x W uint8 array."""
         path = self.frame_paths[index]
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise DataError(f"{path}: cannot be read as an image (corrupt or not an image file)")
+        image = read_frame(path)
         if index > 0:
             first = self._first_shape()
             if image.shape != first:
@@ -137,10 +165,7 @@ class Sequence:
     def _first_shape(self) -> tuple[int, int]:
         cached = self.__dict__.get("_shape")
         if cached is None:
-            image = cv2.imread(str(self.frame_paths[0]), cv2.IMREAD_GRAYSCALE)
-            if image is None:
-                raise DataError(f"{self.frame_paths[0]}: cannot be read as an image")
-            cached = image.shape
+            cached = read_frame(self.frame_paths[0]).shape
             object.__setattr__(self, "_shape", cached)
         return cached
 
@@ -151,9 +176,54 @@ class Sequence:
 
 # ---------------------------------------------------------------------------------------------- reading
 
+def require_regular_file(path: Path, what: str = "file") -> Path:
+    """Refuse FIFOs, devices, sockets and folders where a file is read: opening a FIFO blocks until a
+    writer appears, and a device (/dev/zero) never ends."""
+    path = Path(path)
+    if not path.is_file():
+        kind = ("a FIFO" if path.is_fifo() else "a device" if path.is_char_device() or path.is_block_device()
+                else "a socket" if path.is_socket() else "a folder" if path.is_dir() else "missing")
+        raise DataError(f"{path}: {what} is {kind}, not a regular file")
+    return path
+
+
+def read_text_file(path: Path) -> str:
+    """A dataset text file (ground truth, labels, lists, meta.json) as UTF-8 text, or a DataError."""
+    try:
+        return require_regular_file(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: not UTF-8 text (byte {exc.start}); write it as plain UTF-8") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+
+
+def frame_problem(path: Path, data: bytes | None = None) -> str | None:
+    """Why a frame file cannot be used as it is (not a regular file, empty, cut short), or None. A
+    truncated JPEG still decodes (the missing rows come out grey), so the end marker is checked."""
+    if not path.is_file():
+        return "not a regular file"
+    if data is None:
+        try:
+            with open(path, "rb") as handle:
+                head = handle.read(8)
+                handle.seek(max(0, path.stat().st_size - 64))
+                tail = handle.read()
+        except OSError as exc:
+            return f"cannot be read ({exc.strerror or exc})"
+    else:
+        head, tail = data[:8], data[-64:]
+    if not head:
+        return "empty file"
+    if head[:2] == b"\xff\xd8":
+        return None if tail.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9") else "truncated JPEG (no end-of-image marker)"
+    if head == b"\x89PNG\r\n\x1a\n":
+        return None if tail[-8:-4] == b"IEND" else "truncated PNG (no IEND chunk)"
+    return "not a JPEG or PNG file"
+
+
 def _parse_boxes(path: Path) -> np.ndarray:
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_file(path).splitlines(), start=1):
         text = line.strip()
         if not text:
             continue
@@ -167,12 +237,18 @@ def _parse_boxes(path: Path) -> np.ndarray:
         if not all(np.isfinite(values)):
             raise DataError(f"{path}: line {number}: non-finite value in {text!r}")
         rows.append(values)
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    boxes = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    flat = np.flatnonzero((boxes[:, 2] <= 0) | (boxes[:, 3] <= 0))
+    if flat.size:
+        # a box without area scores IoU 0 and a centre error of its corner: a silent wrong figure
+        raise DataError(f"{path}: {flat.size} of {len(boxes)} boxes have zero or negative width/height "
+                        f"(first: box {flat[0] + 1}, {boxes[flat[0]].tolist()}); every 'x,y,w,h' needs w, h > 0")
+    return boxes
 
 
 def _parse_flags(path: Path) -> np.ndarray:
     flags = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text_file(path).splitlines(), start=1):
         text = line.strip()
         if not text:
             continue
@@ -184,22 +260,30 @@ def _parse_flags(path: Path) -> np.ndarray:
 
 def _read_meta(folder: Path) -> dict:
     path = folder / META
-    if not path.is_file():
+    if not path.exists():
         return {}
     try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        meta = json.loads(read_text_file(path))
+    except json.JSONDecodeError as exc:
         raise DataError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise DataError(f"{path}: expected a JSON object")
     spacing = meta.get("mm_per_px")
     if spacing is not None and not (isinstance(spacing, (list, tuple)) and len(spacing) == 2
-                                    and all(isinstance(v, (int, float)) and v > 0 for v in spacing)):
-        raise DataError(f"{path}: 'mm_per_px' must be [sx, sy] with two positive numbers, got {spacing!r}")
+                                    and all(_positive_number(v) for v in spacing)):
+        raise DataError(f"{path}: 'mm_per_px' must be [sx, sy] with two positive finite numbers, got {spacing!r}")
+    fps = meta.get("fps")
+    if fps is not None and not _positive_number(fps):
+        raise DataError(f"{path}: 'fps' must be a positive finite number, got {fps!r}")
     step = meta.get("frame_step", 1)
-    if not (isinstance(step, int) and step >= 1):
+    if not (isinstance(step, int) and not isinstance(step, bool) and step >= 1):
         raise DataError(f"{path}: 'frame_step' must be an integer >= 1, got {step!r}")
     return meta
+
+
+def _positive_number(value) -> bool:
+    # json reads Infinity and NaN; true is an int to Python
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value)) and value > 0
 
 
 def is_sequence_folder(path: Path) -> bool:
@@ -212,10 +296,14 @@ def load_sequence(path: str | Path) -> Sequence:
     if not folder.is_dir():
         raise DataError(f"{folder}: not a folder (expected a GOT-10k sequence folder)")
     gt_path = folder / GROUNDTRUTH
-    if not gt_path.is_file():
+    if not gt_path.exists():
         raise DataError(f"{folder}: no {GROUNDTRUTH} (a sequence folder needs one 'x,y,w,h' line per frame)")
     frames = sorted((p for p in folder.iterdir() if FRAME_PATTERN.match(p.name)),
                     key=lambda p: int(FRAME_PATTERN.match(p.name).group(1)))
+    special = [p for p in frames if not p.is_file()]
+    if special:
+        raise DataError(f"{folder}: {len(special)} of {len(frames)} frame entries are not regular files "
+                        f"(e.g. {special[0].name}: a FIFO, device or folder named like a frame)")
     if not frames:
         raise DataError(f"{folder}: no frames (expected files named 00000001.jpg or 00000001.png, ...)")
     numbers = [int(FRAME_PATTERN.match(p.name).group(1)) for p in frames]
@@ -226,7 +314,7 @@ def load_sequence(path: str | Path) -> Sequence:
     if len(boxes) != len(frames):
         raise DataError(f"{gt_path}: {len(boxes)} lines for {len(frames)} frames (need one 'x,y,w,h' per frame)")
     absent = np.zeros(len(frames), dtype=bool)
-    if (folder / ABSENCE).is_file():
+    if (folder / ABSENCE).exists():
         absent = _parse_flags(folder / ABSENCE)
         if len(absent) != len(frames):
             raise DataError(f"{folder / ABSENCE}: {len(absent)} lines for {len(frames)} frames")
@@ -234,10 +322,10 @@ def load_sequence(path: str | Path) -> Sequence:
     step = int(meta.get("frame_step", 1))
     raw_index = np.arange(len(frames)) * step
     raw_boxes, raw_absent = boxes, absent
-    if (folder / FULLRATE_GROUNDTRUTH).is_file():
+    if (folder / FULLRATE_GROUNDTRUTH).exists():
         raw_boxes = _parse_boxes(folder / FULLRATE_GROUNDTRUTH)
         raw_absent = np.zeros(len(raw_boxes), dtype=bool)
-        if (folder / FULLRATE_ABSENCE).is_file():
+        if (folder / FULLRATE_ABSENCE).exists():
             raw_absent = _parse_flags(folder / FULLRATE_ABSENCE)
             if len(raw_absent) != len(raw_boxes):
                 raise DataError(f"{folder / FULLRATE_ABSENCE}: {len(raw_absent)} lines for {len(raw_boxes)} raw frames")
@@ -257,11 +345,27 @@ def sequence_names(root: str | Path, split: str | None = None) -> list[str]:
     sub-folder holding a groundtruth.txt, sorted."""
     root = Path(root)
     list_path = root / (f"{split}.txt" if split else LIST)
-    if list_path.is_file():
-        return [line.strip() for line in list_path.read_text().splitlines() if line.strip()]
+    if list_path.exists():
+        names = [line.strip() for line in read_text_file(list_path).splitlines() if line.strip()]
+        outside = [n for n in names if not _inside(root, n)]
+        if outside:
+            raise DataError(f"{list_path}: {len(outside)} of {len(names)} names point outside the dataset "
+                            f"(e.g. {outside[0]!r}); list sequence folder names of {root} only")
+        return names
     if split:
         raise DataError(f"{root}: no {split}.txt (the split list naming that split's sequence folders)")
     return sorted(p.name for p in root.iterdir() if p.is_dir() and is_sequence_folder(p))
+
+
+def _inside(root: Path, name: str) -> bool:
+    """`name` is one folder name whose real path lies inside `root` (no '..', no absolute path, no
+    symlink out of the dataset)."""
+    if Path(name).name != name or name in (".", "..") or "\\" in name:
+        return False
+    try:
+        return (root / name).resolve().is_relative_to(root.resolve())
+    except (OSError, RuntimeError, ValueError):
+        return False
 
 
 def load_dataset(root: str | Path, split: str | None = None) -> list[Sequence]:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from needle.perception.evaluation.metrics import IOU_THRESHOLDS, PRECISION_THRESHOLDS_PX, Scores
-from needle.perception.evaluation.predictions import write_text_atomic
+from needle.perception.evaluation.predictions import save_figure_atomic, write_text_atomic
 from needle.perception.evaluation.runner import REACQUISITION_FRAMES, TrackerResult
 
 CASES = ("in_plane_static", "in_plane_moving", "out_of_plane")
@@ -286,7 +286,7 @@ def plot_curves(results: dict[str, TrackerResult], out_dir: Path) -> list[Path]:
         axes.legend(loc="lower right" if kind == "precision" else "upper right", fontsize=8)
         figure.tight_layout()
         path = out_dir / f"{kind}.png"
-        figure.savefig(path)
+        save_figure_atomic(figure, path)
         plt.close(figure)
         paths.append(path)
     return paths
