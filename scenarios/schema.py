@@ -16,7 +16,7 @@ from typing import Literal, Optional
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from needle.config import StrictModel, load_toml, loads_toml
+from needle.config import StrictModel, load_toml, loads_toml, validate
 from needle.control.config import INSERTION_SPEED_MAX, INSERTION_SPEED_MIN, ControlConfig
 from needle.control.simulated_tracker import SimulatedTrackerConfig
 from needle.drivers.can.config import AxisDriveSection, default_node_id
@@ -27,6 +27,11 @@ from needle.drivers.us_source.config import SourceConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent
 DEFAULT_SCENARIO = SCENARIO_DIR / "default.toml"
+
+# Bounds that guarantee a run progresses: every frame costs frame_period / physics_dt integration
+# substeps, so a vanishing physics step or frame period (or a frame period of years) never gets through.
+FRAME_RATE_MIN, FRAME_RATE_MAX = 1.0, 1000.0     # frames/s of the image source
+PHYSICS_DT_MIN = 1e-5                            # s; the default is 1e-3
 
 
 class InsertionConfig(StrictModel):
@@ -133,7 +138,7 @@ class OutputSection(StrictModel):
 class Scenario(StrictModel):
     name: str = "scenario"
     description: str = ""
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="seeds every random draw of the run (numpy's range)")
     world: WorldConfig = WorldConfig()
     insertion: InsertionConfig = InsertionConfig()
     tracker: TrackerSection = TrackerSection()
@@ -164,6 +169,25 @@ class Scenario(StrictModel):
                                  "clock.mode = 'realtime' (or mock_process = false for the deterministic sim clock)")
         return self
 
+    @field_validator("world")
+    @classmethod
+    def _physics_step_progresses(cls, world: WorldConfig) -> WorldConfig:
+        if world.physics_dt < PHYSICS_DT_MIN:
+            raise ValueError(f"physics_dt = {world.physics_dt:g} s is below {PHYSICS_DT_MIN:g} s: the simulation "
+                             "would take too many substeps per frame to progress (default 1e-3)")
+        return world
+
+    @field_validator("source")
+    @classmethod
+    def _frame_rate_progresses(cls, source: SourceConfig, info: ValidationInfo) -> SourceConfig:
+        world = info.data.get("world")
+        fps = source.fps or (world.image.fps if world is not None else None)
+        if fps is not None and not FRAME_RATE_MIN <= fps <= FRAME_RATE_MAX:
+            key = "fps" if source.fps else "world.image.fps"
+            raise ValueError(f"{key} = {fps:g} frames/s is outside {FRAME_RATE_MIN:g} to {FRAME_RATE_MAX:g}: "
+                             "the run would never progress (or never see a frame)")
+        return source
+
     @field_validator("injections")
     @classmethod
     def _injections_inside_the_run(cls, injections, info):
@@ -181,6 +205,12 @@ class Scenario(StrictModel):
     @property
     def drive_cycle(self) -> float:
         return self.frame_period / self.clock.cycles_per_frame
+
+
+def revalidated(scenario: Scenario, source: str) -> Scenario:
+    """`scenario` after changes made with model_copy (which skips validation), validated again as a
+    whole, so a command-line override meets the same checks as the file: a ConfigError naming `source`."""
+    return validate(Scenario, scenario.model_dump(exclude_unset=True), source=source)
 
 
 def load_scenario(path: str | Path | None) -> Scenario:

@@ -65,7 +65,10 @@ def apply_overrides(scenario, args):
         updates["igtl"] = validate(IgtlServerConfig, {**base, "port": args.igtl_port}, source="--igtl-port")
     if args.no_video:
         updates["output"] = scenario.output.model_copy(update={"video": False})
-    return scenario.model_copy(update=updates) if updates else scenario
+    if not updates:
+        return scenario
+    from needle.scenarios.schema import revalidated   # overrides meet the scenario file's checks
+    return revalidated(scenario.model_copy(update=updates), source="command-line options")
 
 
 def main(args: argparse.Namespace) -> int:
