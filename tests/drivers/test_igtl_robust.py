@@ -370,8 +370,15 @@ def test_a_client_that_stops_reading_is_dropped_and_the_others_keep_receiving():
         server.close()
 
 
-def test_a_pyigtl_client_watches_a_run(tmp_path):
+@pytest.mark.parametrize("started_by", ["--igtl-port", "[igtl] table"])
+def test_a_pyigtl_client_watches_a_run(tmp_path, started_by):
     port = _free_port()
+    if started_by == "--igtl-port":
+        args = ["--igtl-port", str(port)]
+    else:
+        scenario = tmp_path / "watched.toml"
+        scenario.write_text(f'name = "watched"\n[igtl]\nport = {port}\nhost = "127.0.0.1"\n')
+        args = [str(scenario)]
     client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
     seen: dict[str, list] = {"NeedleTipToReference": [], "TrackingStatus": [], "ControllerMode": []}
     stop = threading.Event()
@@ -386,8 +393,7 @@ def test_a_pyigtl_client_watches_a_run(tmp_path):
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
     try:
-        code = main(["run", "--out", str(tmp_path / "run"), "--duration", "3", "--no-video", "--json",
-                     "--igtl-port", str(port)])
+        code = main(["run", *args, "--out", str(tmp_path / "run"), "--duration", "3", "--no-video", "--json"])
     finally:
         stop.set()
         watcher.join(timeout=2)
