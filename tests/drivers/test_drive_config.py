@@ -137,3 +137,45 @@ def test_layout_check_needs_enough_writable_mapping_entries():
             sub.access_type = "const"
     with pytest.raises(DriveError, match=r"TPDO1's mapping \(0x1A00\) has 0 writable entries, the master needs 2"):
         pdo_layout.check_writable_layout(od, pdo_layout.wanted_layout(od, True), "axis")
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _readme_drive_example() -> str:
+    """The indented TOML under the README's 'Real drives: what a scenario must say'."""
+    section = (REPO / "README.md").read_text().split("### Real drives: what a scenario must say", 1)[1]
+    lines, started = [], False
+    for line in section.splitlines():
+        if line.startswith("    [drives]"):
+            started = True
+        if started:
+            if line and not line.startswith("    "):
+                break
+            lines.append(line[4:])
+    assert lines, "the README's hardware section has no [drives] example"
+    return "\n".join(lines)
+
+
+def test_the_readme_hardware_example_is_a_valid_drive_table():
+    text = _readme_drive_example().replace('"path/to/drive.eds"', f'"{E35}"')
+    s = scenario(text)
+    config = stage_bus_config(s.drives, 0.01, s.control.limits)
+    needle = config.axis("needle")
+    assert (s.drives.interface, s.drives.channel, s.drives.mocks) == ("socketcan", "can0", ())
+    assert (needle.node_id, needle.eds, needle.counts_per_metre, needle.mode) == (11, E35, 200000.0, "csp")
+    assert (needle.vendor_id, needle.product_code, needle.soft_limit_max) == (0xFF, 0x1, 0.12)
+    assert [a.node_id for a in config.axes] == [11, 2, 3, 4]
+
+
+def test_the_dry_run_scenario_names_four_e35_drives(monkeypatch):
+    from needle.scenarios.schema import load_scenario
+
+    monkeypatch.chdir(REPO)          # its EDS paths are relative to the repository, where the README runs it
+    s = load_scenario(REPO / "tests" / "drivers" / "peers" / "e35-dry-run.toml")
+    config = stage_bus_config(s.drives, s.drive_cycle, s.control.limits, simulated=False)
+    assert (s.clock.mode, s.drives.transport, s.drives.interface, s.drives.mocks) == \
+        ("realtime", "canopen", "udp_multicast", ())
+    assert [(a.node_id, a.eds.name, a.counts_per_metre, a.invert) for a in config.axes] == [
+        (11, "e35.eds", 200000.0, False), (12, "e35.eds", 200000.0, False), (13, "e35.eds", 200000.0, True),
+        (14, "e35.eds", 200000.0, False)]
