@@ -279,9 +279,9 @@ class ClosedLoopRun:
                     self._request(Trigger.START, t)
                     started = True
                 for k in range(cycles):
-                    commands = self.loop.cycle(self.clock.now() + dt)
-                    self.recorder.journal("cycle", self.clock.now() + dt, {"commands": commands},
-                                          sent=self.stages.sends_commands)
+                    due = self._sync_due(dt) + dt      # when the drives are to reach these setpoints
+                    commands = self.loop.cycle(due)
+                    self.recorder.journal("cycle", due, {"commands": commands}, sent=self.stages.sends_commands)
                     self._drive_cycle(commands, dt)
                     self.injections.each_cycle(self)
                     if k == self._acquire_slot:
@@ -363,6 +363,12 @@ class ClosedLoopRun:
         slept = 0.0
         for command in commands:
             self.stages.command(command)
+        if dt > 0 and self.realtime:
+            # the setpoints are ready: the SYNC goes out at its deadline and the cycle's other work
+            # (frame, plan) follows it. Sent after that work, SYNCs come a varying few ms late, and a
+            # CSP drive that interpolates over the communication period on its own clock catches up
+            # after every early one, faster than the setpoints move
+            slept = self._wait_for(self._cycle_origin + self.cycle_index * dt)
         samples = self.injections.filter_samples(self, self.stages.cycle())
         if dt > 0:
             if self.realtime:
@@ -371,7 +377,6 @@ class ClosedLoopRun:
                 self.world.step(max(0.0, now - self._world_synced))
                 self._world_synced = now
                 self.stages.after_step()
-                slept = self._wait_for(self._cycle_origin + self.cycle_index * dt)
             else:
                 self.world.step(dt)
                 self.stages.after_step()
@@ -405,6 +410,11 @@ class ClosedLoopRun:
         self._tracker_failed = True
         self._on_event(Fault(self.clock.now(), "scenarios.tracker", "TRACKER_FAILED", str(error),
                              reaction="quick stop of every axis"))
+
+    def _sync_due(self, dt: float) -> float:
+        """When the coming cycle's SYNC goes out: in real time at its deadline (now, if that has passed)."""
+        now = self.clock.now()
+        return max(now, self._cycle_origin + self.cycle_index * dt) if self.realtime else now
 
     def _wait_for(self, deadline: float) -> float:
         """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted)."""
