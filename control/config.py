@@ -166,6 +166,17 @@ class SupervisorConfig(StrictModel):
     search_amplitude: Vector3 = Field((4e-3, 4e-3, 0.0),
                                       description="largest sweep around the predicted tip (lateral, elevation, -), m")
     search_period: float = Field(2.0, gt=0, description="one elevation sweep, s")
+    approach_distance: float = Field(2e-3, ge=0,
+                                     description="within this along-path distance of the target the needle slows "
+                                                 "down in proportion (0: no slow-down), m")
+    approach_speed_min: float = Field(0.25e-3, gt=0, description="slowest approach speed near the target, m/s")
+    overshoot_rule: Literal["forward", "back"] = Field(
+        "forward", description="after a slip past the target: forward = hold where the tip is (only ever correct "
+                               "forward); back = withdraw the needle until the tip is back on the target")
+    correction_speed: float = Field(0.5e-3, gt=0, description="needle speed of a correction back, m/s")
+    retarget_tolerance: float = Field(6e-4, gt=0,
+                                      description="along-path error during the hold beyond which the needle corrects "
+                                                  "again (a slip, tissue motion), m")
     hold_time: Optional[float] = Field(None, ge=0,
                                        description="retract automatically after holding at the target; None = wait")
     retracted_depth: float = Field(5e-4, ge=0, description="needle depth counted as retracted, m")

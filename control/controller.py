@@ -100,6 +100,14 @@ class ControlLoop:
         self._tracker_time = arrival if self._tracker_time is None else max(self._tracker_time, arrival)
         return self.estimator.add_observation(obs, now)
 
+    def set_target(self, target) -> None:
+        """The target point in W now (a point of the tissue: it moves with the tissue motion the image
+        shows); the supervisor steers to it from the next plan on."""
+        target = np.asarray(target, dtype=float)
+        if target.shape != (3,) or not np.all(np.isfinite(target)):
+            raise DataError(f"control: target must be three finite coordinates in m, got {target.tolist()}")
+        self.supervisor.target = target
+
     def request(self, trigger: Trigger) -> None:
         self.supervisor.request(trigger)
 
@@ -135,6 +143,7 @@ class ControlLoop:
             estimate = replace(estimate, status=TrackingStatus.SEARCHING)
         self._estimate = estimate
 
+        intent = self._approach(intent, estimate)
         inp = self.trajectory.input
         start = {a: (inp.current_position[i], inp.current_velocity[i], inp.current_acceleration[i])
                  for i, a in enumerate(AXES)}
@@ -185,6 +194,22 @@ class ControlLoop:
         return verdict.commands
 
     # ------------------------------------------------------------- internals
+    def _approach(self, intent: Intent, estimate: StateEstimate) -> Intent:
+        """Near the target the needle slows down in proportion to the distance left (a slip or the
+        estimate's last correction then costs less overshoot); past the target with the `back` rule
+        it withdraws at the correction speed until the tip is back on the target."""
+        cfg = self.config.supervisor
+        low, high = intent.needle_speed_bounds
+        if intent.mode is not Mode.INSERT or high <= 0.0:
+            return intent
+        remaining = self.supervisor.remaining(estimate)
+        if cfg.overshoot_rule == "back" and remaining < -cfg.target_tolerance:
+            return replace(intent, needle_speed_bounds=(-cfg.correction_speed, 0.0))
+        if cfg.approach_distance > 0.0 and remaining < cfg.approach_distance:
+            cap = max(cfg.approach_speed_min, high * max(remaining, 0.0) / cfg.approach_distance)
+            return replace(intent, needle_speed_bounds=(low, min(high, cap)))
+        return intent
+
     def _overshoot_sign(self, intent: Intent, depth: float) -> float:
         if intent.mode is Mode.RETRACT:
             return -1.0

@@ -12,6 +12,8 @@ from needle.events import Fault
 MM = 1e3
 # In-beam and centring are judged once the insertion runs (before, the probe is still moving over the tip).
 INSERTION_MODES = ("INSERT", "TARGET_REACHED", "TRACKING_LOST", "SEARCH", "RETRACT")
+# Frames spent looking for the tip on purpose (the probe sweeps; the needle stands still).
+SEARCH_MODES = ("TRACKING_LOST", "SEARCH")
 
 
 def _stats(values) -> dict:
@@ -44,22 +46,87 @@ def targeting(tip: np.ndarray, target: np.ndarray, direction: np.ndarray) -> dic
             "lateral_mm": MM * float(np.sqrt(max(total ** 2 - along ** 2, 0.0)))}
 
 
-def tracking_losses(t, absent, status) -> list[dict]:
-    """One entry per stretch where the tip is invisible (ground truth): how long until the estimator
-    noticed (status no longer 'tracking') and how long after the tip was visible again it tracked."""
+NOT_APPLICABLE = "n/a"     # re-acquisition of an estimator that never tracks (open loop)
+
+
+def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True) -> list[dict]:
+    """One entry per stretch where the tip is invisible (ground truth), with its cause: `occluded` (an
+    occluder shadows the tip when the stretch starts) or `out_of_beam` (the tip left the beam's
+    visibility edge or the image: drift). How long until the estimator noticed (status no longer
+    'tracking'), and how long until it tracked again, timed from the visibility change: the end of the
+    occluder for an occlusion (whether or not the tip is still in the beam then), the tip's return into
+    the beam otherwise (`time_to_reacquire_after_in_beam_s` times every loss from the latter).
+    `tracks` False (open loop): the re-acquisition times are "n/a"."""
     events = []
     for start, end in _runs(absent):
-        t_start = t[start]
+        t_start = float(t[start])
+        occluder = next(((a, b) for a, b in occlusions if a <= t_start + 1e-9 and t_start < b + 1e-9), None)
+        in_beam_again = float(t[end]) if end < len(t) else None
+        visible_again = in_beam_again if occluder is None else float(occluder[1])
         detected = next((t[i] for i in range(start, len(t)) if status[i] != "tracking"), None)
-        visible_again = t[end] if end < len(t) else None
-        reacquired = None
-        if visible_again is not None:
-            reacquired = next((t[i] for i in range(end, len(t)) if status[i] == "tracking"), None)
-        events.append({"t_start": float(t_start), "duration_s": float((visible_again or t[-1]) - t_start),
-                       "detection_delay_s": None if detected is None else float(detected - t_start),
-                       "time_to_reacquire_s": None if reacquired is None or visible_again is None
-                       else float(reacquired - visible_again)})
+
+        def reacquired_after(moment):
+            if moment is None:
+                return None
+            first = next((t[i] for i in range(len(t)) if t[i] >= moment - 1e-9 and status[i] == "tracking"), None)
+            return None if first is None else float(first - moment)
+
+        events.append({"t_start": t_start, "cause": "occluded" if occluder is not None else "out_of_beam",
+                       "duration_s": float((in_beam_again if in_beam_again is not None else t[-1]) - t_start),
+                       "visible_again_t": visible_again, "in_beam_again_t": in_beam_again,
+                       "detection_delay_s": None if detected is None or not tracks else float(detected - t_start),
+                       "time_to_reacquire_s": reacquired_after(visible_again) if tracks else NOT_APPLICABLE,
+                       "time_to_reacquire_after_in_beam_s": reacquired_after(in_beam_again) if tracks
+                       else NOT_APPLICABLE})
     return events
+
+
+def hold_targeting(t, truth, modes, target_at, direction) -> dict:
+    """Targeting error over the final hold (from the last entry into TARGET_REACHED to the end),
+    against the target where the tissue has it at each frame: mean and max."""
+    reached = [i for i, m in enumerate(modes) if m == "TARGET_REACHED" and (i == 0 or modes[i - 1] != "TARGET_REACHED")]
+    if not reached:
+        return {"frames": 0}
+    index = np.arange(reached[-1], len(t))
+    index = index[np.array([modes[i] == "TARGET_REACHED" for i in index])]
+    rows = [targeting(truth[i], target_at(t[i]), direction) for i in index]
+    along = np.array([r["along_path_mm"] for r in rows])
+    total = np.array([r["total_mm"] for r in rows])
+    return {"frames": int(len(index)), "t_start": float(t[index[0]]), "duration_s": float(t[index[-1]] - t[index[0]]),
+            "along_path_mean_mm": float(along.mean()), "along_path_abs_mean_mm": float(np.abs(along).mean()),
+            "along_path_abs_max_mm": float(np.abs(along).max()), "total_mean_mm": float(total.mean()),
+            "total_max_mm": float(total.max())}
+
+
+def overshoot(t, truth, modes, target_at, direction) -> float | None:
+    """Largest distance the true tip went past the (moving) target along the path once the insertion
+    ran, mm (0: never past it)."""
+    frames = [i for i, m in enumerate(modes) if m in INSERTION_MODES and m != "RETRACT"]
+    if not frames:
+        return None
+    along = [targeting(truth[i], target_at(t[i]), direction)["along_path_mm"] for i in frames]
+    return max(0.0, float(max(along)))
+
+
+def calibration_report(calibration, control, world) -> dict | None:
+    """The needle calibration the controller was given against the bench's hidden truth."""
+    if calibration is None:
+        return None
+    direction = np.asarray(control.needle.direction)
+    angle = float(np.degrees(np.arccos(np.clip(direction @ world.direction / np.linalg.norm(world.direction), -1, 1))))
+    depth = world.config.initial_depth
+    predicted = np.asarray(control.needle.entry_point) + depth * direction
+    # a bent needle's tip heads along its path's tangent, not along the stage axis: what a calibration
+    # insertion at this depth can measure (and what the controller's kinematics need there)
+    k = world.config.curvature
+    tangent = world.direction * np.cos(k * depth) + world.bend_normal * np.sin(k * depth)
+    to_tangent = float(np.degrees(np.arccos(np.clip(direction @ tangent / np.linalg.norm(tangent), -1, 1))))
+    return calibration.as_dict() | {
+        "direction_error_deg": angle,
+        "direction_error_to_path_tangent_deg": to_tangent,
+        "entry_error_mm": MM * float(np.linalg.norm(np.asarray(control.needle.entry_point) - world.entry)),
+        "start_tip_prediction_error_mm": MM * float(np.linalg.norm(predicted - world.path_point(depth))),
+        "true_lag_time_s": float(world.config.lag_time)}
 
 
 def limit_report(cycles: dict, limits, cycle: float, tolerance: float = 1e-6, rate_tolerance: float = 1e-3,
@@ -117,13 +184,20 @@ def run_metrics(recorder, end_reason: str) -> dict:
     absent = np.asarray(s["absent"], dtype=bool)
     active = np.array([m in INSERTION_MODES for m in modes])
     target = np.asarray(control.supervisor.target)
-    direction = np.asarray(control.needle.direction)
+    # the needle's true insertion axis (the controller has only its calibration of it)
+    direction = np.asarray(world.direction, dtype=float)
     direction = direction / np.linalg.norm(direction)
+
+    def target_at(time_point):      # the target is a point of the tissue: it moves with it
+        return world.tissue_point(target, time_point) - world.tissue_offset(0.0)
 
     error = np.linalg.norm(estimate - truth, axis=1)
     finite = np.isfinite(error)
     elevation = np.abs(np.asarray(s["elevation"]))
     half_width = scenario.world.beam_half_width
+    edge = world.visibility_edge         # where the renderer's tip stops counting as visible
+    searching = np.array([m in SEARCH_MODES for m in modes])
+    outside_search = active & ~searching
     geometry = world.geometry
     lateral = np.abs(np.asarray(s["tip_px"])[:, 0] - geometry.width_px / 2.0) * geometry.spacing_x
 
@@ -137,7 +211,8 @@ def run_metrics(recorder, end_reason: str) -> dict:
                                         stop_time=min((f.t for f in faults), default=None))
     frame_compute = [a + b for a, b in zip(recorder.timings["tracker"], recorder.timings["plan"])]
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
-    losses = tracking_losses(t, absent, status)
+    tracks = scenario.compare.estimator != "open_loop"
+    losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks)
     window = active & finite
     reached = end_reason in REACHED
     return {
@@ -145,14 +220,23 @@ def run_metrics(recorder, end_reason: str) -> dict:
         "end_reason": end_reason,
         "target_reached": reached,
         "outcome": outcome_line(end_reason, faults, modes[-1], scenario.clock.duration,
-                                targeting(truth[-1], target, direction)["along_path_mm"]),
+                                targeting(truth[-1], target_at(t[-1]), direction)["along_path_mm"]),
         "duration_s": float(t[-1]),
         "frames": int(len(t)),
         "final_mode": modes[-1],
-        "targeting": targeting(truth[-1], target, direction),
+        "targeting": targeting(truth[-1], target_at(t[-1]), direction),
+        "targeting_hold": hold_targeting(t, truth, modes, target_at, direction),
+        "overshoot_mm": overshoot(t, truth, modes, target_at, direction),
         "target_mm": [MM * float(v) for v in target],
-        "tip_in_beam_fraction": float(np.mean(elevation[active] <= half_width)) if active.any() else None,
+        "target_final_mm": [MM * float(v) for v in target_at(t[-1])],
+        "tip_in_beam_fraction": float(np.mean(elevation[active] <= edge)) if active.any() else None,
+        "tip_in_beam_outside_search_fraction": float(np.mean(elevation[outside_search] <= edge))
+        if outside_search.any() else None,
+        "search_fraction": float(np.mean(searching[active])) if active.any() else None,
         "beam_half_width_mm": MM * half_width,
+        "visibility_edge_mm": MM * edge,
+        "losses_by_cause": _counts(loss["cause"] for loss in losses),
+        "calibration": calibration_report(getattr(recorder, "calibration", None), control, world),
         "lateral_centring_mm": {"mean": MM * float(lateral[active].mean()) if active.any() else None,
                                 "max": MM * float(lateral[active].max()) if active.any() else None},
         "estimate_error_mm": {

@@ -88,6 +88,8 @@ def replay(run: Path) -> ReplayResult:
                                  now=t)
         elif kind == "request":
             loop.request(Trigger(p["trigger"]))
+        elif kind == "target":
+            loop.set_target(p["point"])
         elif kind == "fault":
             loop.supervisor.report_fault(Fault(p["t"], p["source"], p["code"], p["message"], Severity(p["severity"]),
                                                p.get("data") or {}, p.get("reaction", "")))

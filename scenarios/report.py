@@ -24,8 +24,9 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
     t = np.asarray(s["t"])
     truth, est, sigma = (np.asarray(s[k]) * 1e3 for k in ("truth", "estimate", "sigma"))
     target = np.asarray(control.supervisor.target) * 1e3
-    direction = np.asarray(control.needle.direction) / np.linalg.norm(control.needle.direction)
-    entry = np.asarray(control.needle.entry_point) * 1e3
+    # the true insertion axis (the report judges against the truth; the controller has its calibration)
+    direction = np.asarray(recorder.world.direction) / np.linalg.norm(recorder.world.direction)
+    entry = np.asarray(recorder.world.entry) * 1e3
     absent = np.asarray(s["absent"], dtype=bool)
 
     figure, axes = plt.subplots(3, 2, figsize=(13, 10), dpi=100)
@@ -37,7 +38,9 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
     a_depth.plot(t, along_est, color="C1", ls="--", label="estimate")
     a_depth.fill_between(t, along_est - 3 * np.linalg.norm(sigma, axis=1), along_est + 3 * np.linalg.norm(sigma, axis=1),
                          color="C1", alpha=0.15, label="estimate ±3σ")
-    a_depth.axhline((target - entry) @ direction, color="k", lw=0.8, ls=":", label="target")
+    # the target is a point of the tissue: it moves with the tissue
+    moving_target = target + np.array([recorder.world.tissue_offset(x) for x in t]) * 1e3
+    a_depth.plot(t, (moving_target - entry) @ direction, color="k", lw=0.8, ls=":", label="target")
     _shade(a_depth, t, absent)
     a_depth.set(title="Tip along the insertion path", xlabel="t (s)", ylabel="mm")
     a_depth.legend(fontsize=8, loc="lower right")
@@ -54,6 +57,10 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
     half = recorder.scenario.world.beam_half_width * 1e3
     a_elev.plot(t, np.asarray(s["elevation"]) * 1e3, color="C4", label="tip elevation offset (truth)")
     a_elev.axhspan(-half, half, color="C2", alpha=0.12, label="beam (half-width)")
+    edge = metrics.get("visibility_edge_mm")
+    if edge is not None:
+        for sign in (-1, 1):
+            a_elev.axhline(sign * edge, color="C2", lw=0.8, ls="--", label="visibility edge" if sign > 0 else None)
     _shade(a_elev, t, absent)
     a_elev.set(title="Tip in the imaging plane", xlabel="t (s)", ylabel="mm")
     a_elev.legend(fontsize=8)
@@ -87,10 +94,15 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
     a_vel.legend(fontsize=8, ncol=2)
 
     tgt = metrics.get("targeting", {})
+    hold = metrics.get("targeting_hold") or {}
     beam = metrics.get("tip_in_beam_fraction")
+    outside = metrics.get("tip_in_beam_outside_search_fraction")
+    held = (f", over the hold {hold['along_path_mean_mm']:+.2f} mean / {hold['along_path_abs_max_mm']:.2f} max"
+            if hold.get("frames") else "")
     figure.suptitle(
-        f"{recorder.scenario.name}: {metrics.get('end_reason')} — along-path error {tgt.get('along_path_mm', float('nan')):+.2f} mm, "
-        f"total {tgt.get('total_mm', float('nan')):.2f} mm, tip in beam {100 * (beam or 0):.1f} %, "
+        f"{recorder.scenario.name}: {metrics.get('end_reason')} — along-path error {tgt.get('along_path_mm', float('nan')):+.2f} mm"
+        f"{held}, total {tgt.get('total_mm', float('nan')):.2f} mm\ntip in beam {100 * (beam or 0):.1f} % "
+        f"({100 * (outside or 0):.1f} % outside searches), overshoot {metrics.get('overshoot_mm') or 0:.2f} mm, "
         f"limit violations {metrics.get('limit_violations')}", fontsize=11)
     for row in axes:
         for ax in row:

@@ -24,8 +24,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from needle.config import validate
 from needle.errors import ConfigError
+from needle.control.calibration import NeedleCalibration
 from needle.control.config import ControlConfig
 from needle.control.controller import ControlLoop
 from needle.control.model import ImagingModel
@@ -38,86 +38,30 @@ from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault, Severity
 from needle.geometry import box_around
+from needle.scenarios.bench_calibration import needle_calibration
+from needle.scenarios.control_setup import BenchKnowledge, control_config_for
 from needle.scenarios.background_tracker import BackgroundTracker, TrackerFailed, TrackerProcess
 from needle.scenarios.frame_check import FrameCheck
 from needle.scenarios.injections import InjectionPlan
 from needle.scenarios.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
+from needle.scenarios.target_tracking import TissueTarget
 from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
 from needle.scenarios.trackers import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
-ENCODER_TIMEOUT_CYCLES = 3   # drive cycles an encoder sample may age before the safety layer faults
 STEP_OVERRUN_PERIODS = 2.0   # real time: a control step (estimate + MPC + checks) longer than this many frame periods faults
-
-
-# Control keys the runner fills from the bench and [insertion] while control_defaults = true, and
-# where each comes from: a scenario that sets one of them under [control] is refused (it would be
-# overwritten without a word).
-RUNNER_FILLS = {
-    ("needle", "entry_point"): "the bench's needle registration plus insertion.calibration_error",
-    ("needle", "direction"): "the bench's needle direction (world.case, world.insertion_angle_deg)",
-    ("needle", "axial_lag_time"): "world.lag_time",
-    ("probe", "slice_thickness"): "world.beam_half_width",
-    ("supervisor", "target"): "insertion.target_depth and insertion.target_offset",
-    ("supervisor", "insertion_speed"): "insertion.speed",
-    ("supervisor", "probe_contact_z"): "world.probe_start",
-    ("supervisor", "hold_time"): "insertion.hold and insertion.retract",
-    ("mpc", "dt"): "the frame period (world.image.fps or source.fps)",
-    ("trajectory", "cycle"): "the drive cycle (clock.cycles_per_frame)",
-}
-
-
-def _refuse_overwritten(scenario: Scenario) -> None:
-    control = scenario.control
-    for (section, key), origin in RUNNER_FILLS.items():
-        if section in control.model_fields_set and key in getattr(control, section).model_fields_set:
-            raise ConfigError(f"scenario {scenario.name}: control.{section}.{key} is filled by the runner from "
-                              f"{origin} while control_defaults = true; set it there, or set control_defaults = false")
-
-
-def _check_speed(scenario: Scenario) -> None:
-    """insertion.speed against what the control layer accepts, named by both keys."""
-    speed, sup = scenario.insertion.speed, scenario.control.supervisor
-    lo, hi = sup.insertion_speed_range
-    if not lo <= speed <= hi:
-        raise ConfigError(f"scenario {scenario.name}: insertion.speed {speed * 1e3:g} mm/s is outside "
-                          f"control.supervisor.insertion_speed_range [{lo * 1e3:g}, {hi * 1e3:g}] mm/s")
-    vmax = scenario.control.limits.needle.max_velocity
-    if speed > vmax:
-        raise ConfigError(f"scenario {scenario.name}: insertion.speed {speed * 1e3:g} mm/s exceeds "
-                          f"control.limits.needle.max_velocity {vmax * 1e3:g} mm/s")
-
-
-def control_config_for(scenario: Scenario, world: World) -> ControlConfig:
-    """The control settings of a scenario: the bench's calibration (needle entry and direction,
-    imaging slice), the target point, insertion speed and cycle times, unless the file sets
-    `control_defaults = false`."""
-    config = scenario.control
-    if not scenario.control_defaults:
-        return config
-    _refuse_overwritten(scenario)
-    _check_speed(scenario)
-    data = config.model_dump(mode="python")
+def bench_knowledge(scenario: Scenario, world: World, imaging: ImagingModel, insert: bool = True) -> BenchKnowledge:
+    """What the simulated bench tells the controller: the needle calibration (registration with the
+    scenario's stated errors, refined by a tracked calibration insertion on a twin of the bench), the
+    probe's beam width and contact depth, and the target point as marked in the first image (the
+    scenario places it on the nominal path; it is a point of the tissue)."""
     target = world.entry + scenario.insertion.target_depth * world.direction + np.asarray(scenario.insertion.target_offset)
-    calibrated_entry = world.entry + np.asarray(scenario.insertion.calibration_error)
-    data["needle"]["entry_point"] = tuple(float(v) for v in calibrated_entry)
-    data["needle"]["direction"] = tuple(float(v) for v in world.direction)
-    # the tissue's compression time constant, as identified on the bench before the run
-    data["needle"]["axial_lag_time"] = float(scenario.world.lag_time)
-    data["probe"]["slice_thickness"] = 2.0 * scenario.world.beam_half_width
-    data["supervisor"]["target"] = tuple(float(v) for v in target)
-    data["supervisor"]["insertion_speed"] = scenario.insertion.speed
-    data["supervisor"]["probe_contact_z"] = float(scenario.world.probe_start[2])
-    data["supervisor"]["hold_time"] = scenario.insertion.hold if scenario.insertion.retract else None
-    data["mpc"]["dt"] = scenario.frame_period
-    data["trajectory"]["cycle"] = scenario.drive_cycle
-    # an encoder sample is stale after a few drive cycles, not after a fixed time: at a slow drive rate
-    # the latest sample is a whole cycle old by design (at least the configured limit)
-    data["safety"]["encoder_timeout"] = max(config.safety.encoder_timeout, ENCODER_TIMEOUT_CYCLES * scenario.drive_cycle)
-    if scenario.world.case == "in_plane_static" and "lateral" not in config.mpc.weights.model_fields_set:
-        data["mpc"]["weights"]["lateral"] = 0.0      # the paper's static case: the probe stays put laterally
-    return validate(ControlConfig, data, source=f"scenario {scenario.name} [control]")
+    return BenchKnowledge(calibration=needle_calibration(scenario, world, imaging, insert=insert),
+                          slice_thickness=2.0 * scenario.world.beam_half_width,
+                          probe_contact_z=float(scenario.world.probe_start[2]),
+                          target=tuple(float(v) for v in target),
+                          static_probe=scenario.world.case == "in_plane_static")
 
 
 @dataclass(frozen=True)
@@ -127,6 +71,7 @@ class CheckedScenario:
     scenario: Scenario
     world_config: object
     control_config: ControlConfig
+    calibration: Optional[NeedleCalibration] = None
 
     def summary(self) -> str:
         from needle.control.reachability import Workspace
@@ -137,21 +82,24 @@ class CheckedScenario:
                 f"inside the run's {self.scenario.clock.duration:g} s")
 
 
-def check_scenario(scenario: Scenario) -> CheckedScenario:
+def check_scenario(scenario: Scenario, calibrate: bool = False) -> CheckedScenario:
     """Everything that can be known before a run, checked without running (and without touching any
     folder): injections (kinds, transport, inside the run), the control settings the runner derives,
-    and whether the target can be reached and followed. Each problem is one ConfigError line."""
+    and whether the target can be reached and followed. Each problem is one ConfigError line.
+    `calibrate`: run the calibration insertion (a run does; a check uses the registration alone)."""
     plan = InjectionPlan(scenario.injections)
     plan.check_transport(scenario.drives.transport)
     plan.check_times(scenario.clock.duration)
     world_config = plan.apply_to_world(scenario.world)
     world = World(world_config, seed=scenario.seed)
-    config = control_config_for(scenario, world)
+    imaging = ImagingModel.from_config(scenario.control.probe, world.geometry)
+    bench = bench_knowledge(scenario, world, imaging, insert=calibrate)
+    config = control_config_for(scenario, bench)
     target_key = ("insertion.target_depth / insertion.target_offset" if scenario.control_defaults
                   else "control.supervisor.target")
     check_reachable(config, world.geometry, scenario.world.initial_depth, f"scenario {scenario.name}", target_key,
                     prefix="control.")
-    return CheckedScenario(scenario, world_config, config)
+    return CheckedScenario(scenario, world_config, config, bench.calibration)
 
 
 @dataclass
@@ -171,19 +119,25 @@ class ClosedLoopRun:
         self.out = Path(out)
         self.progress = progress
         self.realtime = scenario.clock.mode == "realtime"
+        # the needle calibration (its calibration insertion is tracked as in the run) comes first: the
+        # run's clock starts after it
+        checked = check_scenario(scenario, calibrate=scenario.control_defaults)
+        self.calibration = checked.calibration
         self.clock = WallClock(origin=time.monotonic()) if self.realtime else SimClock()
-        checked = check_scenario(scenario)
         self.injections = InjectionPlan(scenario.injections)
         self.world = World(checked.world_config, seed=scenario.seed)
         self.control_config = checked.control_config
         self.geometry = self.world.geometry
         self.imaging = ImagingModel.from_config(self.control_config.probe, self.geometry)
         self.recorder = RunRecorder(self.out, scenario, self.control_config, self.world)
+        self.recorder.calibration = self.calibration     # for metrics.json: the calibration against the hidden truth
         self.recorder.on_storage_error = self._on_storage_error
         self.frame_check = FrameCheck(self.geometry)
         self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event,
                                 estimator=scenario.compare.estimator)
         self.loop.set_homed(True)
+        self.target = (TissueTarget(self.imaging, self.control_config.supervisor.target)
+                       if scenario.insertion.target_tracking and scenario.control_defaults else None)
         # the OpenIGTLink port is taken before the drives are: a port in use leaves nothing half open
         self.igtl = None if scenario.igtl is None else RunStream(scenario.igtl, self.control_config.needle.direction)
         self.stages = self._stages()
@@ -266,6 +220,7 @@ class ClosedLoopRun:
             truth = self.world.ground_truth()
             self.tracker.init(frame, truth.box)                # the operator marks the tip once
             self.recorder.journal("init", frame.t_acquired, {"box": truth.box})
+            self._follow_target(frame)
             step = self._plan(frame, observation=None, truth=truth)
             started = False
             reached_at: Optional[float] = None
@@ -343,8 +298,18 @@ class ClosedLoopRun:
         if frame is not None:
             self.loop.add_frame(frame.t_acquired, now=self.clock.now())
             self.recorder.journal("frame", frame.t_acquired, {})
+            self._follow_target(frame)
             observation = self._track(frame)
         return frame, observation, truth
+
+    def _follow_target(self, frame) -> None:
+        """The target moves with the tissue the image shows; the control layer steers to where it is now."""
+        if self.target is None or frame is None:
+            return
+        pose = self.world.probe_pose() if frame.probe_pose is None else frame.probe_pose
+        point = self.target.update(frame, pose)
+        self.loop.set_target(point)
+        self.recorder.journal("target", frame.t_acquired, {"point": [float(v) for v in point]})
 
     def _acquire(self):
         """The next image. In real time it is stamped with the run clock at acquisition (the simulated

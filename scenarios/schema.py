@@ -5,7 +5,7 @@ controller settings, the clock, the drives and their transport, the image source
 Every table is optional except what differs from the defaults; unknown keys are errors that name the
 file and the key. `[control]` is the control layer's own ControlConfig; while `control_defaults` is
 true the runner fills in what the bench and `[insertion]` define (needle entry/direction calibration,
-target point, insertion speed, cycle times: scenarios/runner.py RUNNER_FILLS), and a scenario that
+target point, insertion speed, cycle times: scenarios/control_setup.py RUNNER_FILLS), and a scenario that
 sets one of those under `[control]` is refused rather than silently overwritten. Injections must
 start inside the run. `needle run --check` validates a scenario (and its reachability) without running.
 """
@@ -45,9 +45,28 @@ class InsertionConfig(StrictModel):
     calibration_error: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0), description="error of the needle-base registration the controller is given (its entry "
                                      "point minus the true one), m: what kinematics alone cannot see")
+    target_tracking: bool = Field(True, description="the target moves with the tissue motion the image shows "
+                                                    "(a speckle patch below it, tracked in every image)")
     start_delay: float = Field(0.5, ge=0, description="s of imaging before START is given")
     retract: bool = Field(False, description="retract after holding at the target")
     hold: float = Field(1.0, ge=0, description="s held at the target before the run ends (or retracts)")
+
+
+class CalibrationSection(StrictModel):
+    """How the controller gets the needle's calibration (scenarios/bench_calibration.py): the stage's
+    registration with errors of the stated sizes, refined by a short tracked calibration insertion."""
+
+    method: Literal["insertion", "registration"] = Field(
+        "insertion", description="insertion: the registration refined by a tracked calibration insertion (in-plane "
+                                 "heading and intercept, lag time); registration: the registration alone, lag_prior")
+    direction_error_deg: float = Field(1.5, ge=0, le=10, description="registration error of the needle direction, deg")
+    entry_error: float = Field(1e-3, ge=0, le=0.01, description="registration error of the entry point, m")
+    lag_prior: float = Field(0.3, ge=0, le=10, description="lag time constant assumed where none is identified, s")
+    stroke: float = Field(5e-3, gt=0, le=0.02, description="calibration insertion length, m")
+    speed: float = Field(2e-3, ge=INSERTION_SPEED_MIN, le=INSERTION_SPEED_MAX,
+                         description="calibration insertion speed, m/s")
+    settle: float = Field(0.3, ge=0, le=5, description="s imaged at rest before the calibration insertion")
+    dwell: float = Field(2.0, ge=0, le=10, description="s imaged after it stops (the lag shows here)")
 
 
 class TrackerSection(StrictModel):
@@ -141,6 +160,7 @@ class Scenario(StrictModel):
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seeds every random draw of the run (numpy's range)")
     world: WorldConfig = WorldConfig()
     insertion: InsertionConfig = InsertionConfig()
+    calibration: CalibrationSection = CalibrationSection()
     tracker: TrackerSection = TrackerSection()
     control: ControlConfig = ControlConfig()
     control_defaults: bool = Field(True, description="fill control's needle calibration, target and speed "

@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import statistics
 import sys
 import time
 import tomllib
@@ -30,6 +31,7 @@ from pydantic import Field
 
 from needle.config import StrictModel, read_toml, validate
 from needle.errors import ConfigError
+from needle.scenarios.run_folder import folder_name, new_run_folder
 from needle.scenarios.schema import DEFAULT_SCENARIO, SCENARIO_DIR, Scenario
 
 SUITE_DIR = SCENARIO_DIR / "suites"
@@ -112,42 +114,106 @@ def expand(path: Path) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
         for estimator in suite.estimators:
             data_e = _set(_set(data, "compare.estimator", estimator), "name", f"{name}__{estimator}")
             scenarios.append((f"{name}__{estimator}", validate(Scenario, data_e, source=f"{path} run '{name}'")))
+    _refuse_shared_folders(path, [run_name for run_name, _ in scenarios])
     return suite, scenarios
 
 
-ROW_KEYS = ("scenario", "estimator", "end_reason", "along_path_mm", "total_mm", "in_beam_pct", "estimate_rms_mm",
-            "limit_violations", "reacquire_s", "wall_s")
+def _refuse_shared_folders(path: Path, names: list[str]) -> None:
+    """Two runs whose names give the same run folder would cross their records: refused at load."""
+    seen: dict[str, str] = {}
+    for name in names:
+        folder = folder_name(name)
+        if folder in seen:
+            raise ConfigError(f"{path}: runs '{seen[folder]}' and '{name}' would share the run folder '{folder}': "
+                              "give each run its own name")
+        seen[folder] = name
+
+
+ROW_KEYS = ("scenario", "estimator", "end_reason", "along_path_mm", "hold_along_mm", "hold_along_max_mm",
+            "overshoot_mm", "in_beam_pct", "in_beam_outside_search_pct", "search_pct", "estimate_rms_mm",
+            "reacquire_s", "drift_losses", "limit_violations", "wall_s")
+# Per-estimator summary over the suite's scenarios: (column, how the runs are combined).
+SUMMARY = (("hold_along_mm", "median |.|"), ("hold_along_max_mm", "max"), ("overshoot_mm", "max"),
+           ("in_beam_pct", "mean"), ("in_beam_outside_search_pct", "mean"), ("search_pct", "mean"),
+           ("estimate_rms_mm", "mean"), ("reacquire_s", "max"), ("drift_losses", "sum"))
 
 
 def summarise(name: str, scenario: Scenario, metrics: dict, wall: float) -> dict:
+    """One table row: targeting at the last frame and over the final hold (against the target where
+    the tissue has it), overshoot, the tip in the beam (overall and outside searches), searching, the
+    estimate's error, the slowest re-acquisition after an occlusion ends ("n/a" for an estimator that
+    never tracks), and the losses that drift caused (the tip left the beam with no occluder)."""
     targeting = metrics.get("targeting", {})
-    losses = [loss["time_to_reacquire_s"] for loss in metrics.get("tracking_losses", [])
-              if loss.get("time_to_reacquire_s") is not None]
-    beam = metrics.get("tip_in_beam_fraction")
+    hold = metrics.get("targeting_hold", {})
+    losses = metrics.get("tracking_losses", [])
+    times = [loss.get("time_to_reacquire_s") for loss in losses if loss.get("cause") == "occluded"]
+    if any(value == "n/a" for value in times):
+        reacquire = "n/a"
+    else:
+        known = [value for value in times if value is not None]
+        reacquire = max(known) if known else None
+
+    def pct(key):
+        value = metrics.get(key)
+        return None if value is None else 100 * value
+
     return {"scenario": name.rsplit("__", 1)[0], "estimator": scenario.compare.estimator,
             "end_reason": metrics.get("end_reason"), "along_path_mm": targeting.get("along_path_mm"),
-            "total_mm": targeting.get("total_mm"), "in_beam_pct": None if beam is None else 100 * beam,
-            "estimate_rms_mm": metrics.get("estimate_error_mm", {}).get("rms"),
-            "limit_violations": metrics.get("limit_violations"),
-            "reacquire_s": max(losses) if losses else None, "wall_s": wall}
+            "total_mm": targeting.get("total_mm"), "hold_along_mm": hold.get("along_path_mean_mm"),
+            "hold_along_max_mm": hold.get("along_path_abs_max_mm"), "overshoot_mm": metrics.get("overshoot_mm"),
+            "in_beam_pct": pct("tip_in_beam_fraction"), "in_beam_outside_search_pct": pct("tip_in_beam_outside_search_fraction"),
+            "search_pct": pct("search_fraction"), "estimate_rms_mm": metrics.get("estimate_error_mm", {}).get("rms"),
+            "limit_violations": metrics.get("limit_violations"), "reacquire_s": reacquire,
+            "drift_losses": metrics.get("losses_by_cause", {}).get("out_of_beam", 0), "wall_s": wall}
+
+
+def _cell(key, value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:+.2f}" if key in ("along_path_mm", "hold_along_mm") else f"{value:.2f}"
+    return str(value)
+
+
+def _markdown(keys, rows) -> list[str]:
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    return lines + ["| " + " | ".join(_cell(k, r.get(k)) for k in keys) + " |" for r in rows]
+
+
+def _combine(values, how: str):
+    values = [v for v in values if isinstance(v, (int, float))]
+    if not values:
+        return None
+    if how == "median |.|":
+        return float(statistics.median(abs(v) for v in values))
+    if how == "max":
+        return float(max(values))
+    if how == "sum":
+        return float(sum(values))
+    return float(sum(values) / len(values))
 
 
 def table(rows: list[dict]) -> str:
-    def cell(key, value):
-        if value is None:
-            return "-"
-        if isinstance(value, float):
-            return f"{value:+.2f}" if key == "along_path_mm" else f"{value:.2f}"
-        return str(value)
-
-    lines = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]
-    lines += ["| " + " | ".join(cell(k, r[k]) for k in ROW_KEYS) + " |" for r in rows]
+    """A table per scenario (one row per estimator), then the per-estimator summary over them."""
+    lines: list[str] = []
+    scenarios = list(dict.fromkeys(row["scenario"] for row in rows))
+    for name in scenarios:
+        lines += [f"### {name}", ""] + _markdown(ROW_KEYS[1:], [r for r in rows if r["scenario"] == name]) + [""]
+    estimators = list(dict.fromkeys(row["estimator"] for row in rows))
+    summary = []
+    for estimator in estimators:
+        mine = [r for r in rows if r["estimator"] == estimator]
+        summary.append({"estimator": estimator, "runs": len(mine),
+                        "reached": sum(r["end_reason"] in ("target reached", "retracted") for r in mine),
+                        **{f"{key} ({how})": _combine([r.get(key) for r in mine], how) for key, how in SUMMARY}})
+    lines += ["### over the suite", ""] + _markdown(["estimator", "runs", "reached"] + [f"{k} ({h})" for k, h in SUMMARY],
+                                                   summary)
     by_estimator: dict[str, list[float]] = {}
     for row in rows:
         if row["along_path_mm"] is not None:
             by_estimator.setdefault(row["estimator"], []).append(abs(row["along_path_mm"]))
     lines.append("")
-    lines.append("Mean |along-path targeting error| per estimator: " + ", ".join(
+    lines.append("Mean |along-path targeting error| at the last frame per estimator: " + ", ".join(
         f"{k} {sum(v) / len(v):.2f} mm ({len(v)} runs)" for k, v in by_estimator.items()))
     return "\n".join(lines)
 
@@ -181,16 +247,19 @@ def check_suite(name: str, json_output: bool = False) -> int:
 
 def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output: bool = False) -> int:
     from needle.commands.common import emit_json, prepare_out
+    from needle.commands.run import refuse_busy_bus
     from needle.scenarios.runner import run_scenario
 
     suite, scenarios = checked(name)
-    out = prepare_out(out, default=Path("runs") / f"suite-{suite.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    for _, scenario in scenarios:
+        refuse_busy_bus(scenario)               # a CAN port another run holds: refused before any folder
+    out = prepare_out(out) if out is not None else new_run_folder(Path("runs"), f"suite-{suite.name}")
     rows = []
     for index, (run_name, scenario) in enumerate(scenarios, start=1):
         if not json_output:
             sys.stderr.write(f"[{index}/{len(scenarios)}] {run_name}\n")
         started = time.monotonic()
-        result = run_scenario(scenario, out / run_name, checkpoint)
+        result = run_scenario(scenario, out / folder_name(run_name), checkpoint)
         rows.append(summarise(run_name, scenario, result.metrics, time.monotonic() - started))
         (out / "suite.json").write_text(json.dumps({"suite": suite.name, "rows": rows}, indent=2) + "\n")
     text = table(rows)

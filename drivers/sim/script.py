@@ -38,8 +38,11 @@ class InsertionProgram(StrictModel):
 class ScriptedInsertion:
     """Call `command(world)` before each `world.step(dt)`; it sets axis setpoints for the next step."""
 
-    def __init__(self, world: World, program: InsertionProgram | None = None):
+    def __init__(self, world: World, program: InsertionProgram | None = None, direction=None):
+        """`direction`: the needle direction the probe follows (default the world's true one; a bench
+        program passes its calibrated one, which is all a real bench has)."""
         self.program = program or InsertionProgram()
+        self.direction = world.direction if direction is None else direction
         self.s0 = world.encoder_depth
         self.probe0 = {name: world.axes[name].position for name in ("probe_x", "probe_y", "probe_z")}
         follow = self.program.follow
@@ -69,7 +72,7 @@ class ScriptedInsertion:
         t = world.t + lookahead
         travelled, rate = self.progress(t)
         world.axes["needle"].command(self.s0 + travelled, rate)
-        d = world.direction
+        d = self.direction
         axis = {"lateral": ("probe_x", 0), "elevation": ("probe_y", 1)}.get(self.follow)
         if axis is None:
             return

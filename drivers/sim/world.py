@@ -118,6 +118,21 @@ def visibility_weight(elevation_offset, half_width: float):
     return np.clip(1.0 - r * r, 0.0, 1.0)
 
 
+def visibility_edge(half_width: float, absent_below: float) -> float:
+    """Elevation offset at which the tip stops counting as visible: where `visibility_weight` falls to
+    `absent_below` (found on the function itself by bisection, so it follows any change of the profile)."""
+    if absent_below <= 0.0:
+        return half_width
+    lo, hi = 0.0, half_width
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if float(visibility_weight(mid, half_width)) >= absent_below:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def needle_direction(case: str, angle_deg: float) -> np.ndarray:
     """Unit insertion direction in W. In-plane: in the x-z plane (imaging plane of a probe at y=0);
     out-of-plane: in the y-z plane, so the needle crosses the imaging plane."""
@@ -139,6 +154,27 @@ def default_entry(case: str, angle_deg: float, initial_depth: float, stroke: flo
         # the tip reaches the imaging plane (y = 0) at the initial depth
         return np.array([0.0, -d[1] * initial_depth, z_entry])
     return np.array([-d[0] * s_mid, 0.0, z_entry])
+
+
+@dataclass(frozen=True)
+class NeedleRegistration:
+    """What the bench's hand-eye registration of the needle stage reports: the insertion axis in W
+    (entry point, unit direction), with the registration's stated 1-sigma errors. In the simulator it
+    is the hidden truth plus errors of the stated size in seeded random directions."""
+
+    entry: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    entry_sigma: float              # m
+    direction_sigma_deg: float
+
+
+def _unit_perpendicular(vector: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    while True:
+        candidate = rng.normal(size=3)
+        candidate -= vector * float(candidate @ vector)
+        norm = float(np.linalg.norm(candidate))
+        if norm > 1e-6:
+            return candidate / norm
 
 
 @dataclass(frozen=True)
@@ -314,6 +350,30 @@ class World:
 
     def beam_profile(self, elevation_offset) -> np.ndarray | float:
         return beam_profile(elevation_offset, self.config.beam_half_width)
+
+    @property
+    def visibility_edge(self) -> float:
+        """Elevation offset beyond which the tip counts as absent, m (about 1.3 mm for 1.5 mm beam)."""
+        return visibility_edge(self.config.beam_half_width, self.config.absent_below)
+
+    def registration(self, direction_error_deg: float, entry_error: float,
+                     entry_offset: tuple[float, float, float] = (0.0, 0.0, 0.0), seed: int = 0) -> NeedleRegistration:
+        """The needle stage's registration as a bench's hand-eye calibration would report it: the true
+        direction turned by `direction_error_deg` about a random axis, the true entry moved by
+        `entry_error` in a random direction plus `entry_offset` (a deliberate, named error)."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(seed), 0xCA1B]))
+        d = self.direction / np.linalg.norm(self.direction)
+        angle = math.radians(direction_error_deg)
+        direction = math.cos(angle) * d + math.sin(angle) * _unit_perpendicular(d, rng)
+        shift = rng.normal(size=3)
+        shift *= entry_error / max(float(np.linalg.norm(shift)), 1e-12)
+        entry = self.entry + shift + np.asarray(entry_offset, dtype=float)
+        return NeedleRegistration(tuple(float(v) for v in entry), tuple(float(v) for v in direction / np.linalg.norm(direction)),
+                                  float(entry_error), float(direction_error_deg))
+
+    def tissue_point(self, point_at_rest: np.ndarray, t: float | None = None) -> np.ndarray:
+        """Where a point fixed in the tissue (given where it is with the tissue at rest) is at time t."""
+        return np.asarray(point_at_rest, dtype=float) + self.tissue_offset(t)
 
     # ------------------------------------------------------------------------------------- outputs
 

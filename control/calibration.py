@@ -1,0 +1,143 @@
+"""The needle stage's calibration from what a bench measures: a registration (hand-eye) of the
+insertion axis with its stated errors, refined by a short calibration insertion.
+
+The calibration insertion advances the needle a few millimetres at a constant speed and then dwells,
+while the probe images it. Its inputs are the encoder depth at every drive cycle and the tracked tip
+in W (image pixel -> probe frame -> W through the probe encoders) on every confident frame. Nothing
+here knows the bench's true parameters.
+
+The image measures the tip only in the imaging plane (lateral x and depth z of P, which is parallel
+to W); its elevation is the probe's, to within the beam. So the insertion fits the in-plane heading
+of the axis and its in-plane intercept, and the elevation component of the direction and entry stays
+the registration's. The tissue's axial lag (the tip's cut length follows the stage depth through a
+first-order lag, see control.model.AxialLag) shows as the tip going on after the stage stops: its
+time constant is the one whose lag-filtered stage depth explains the tracked tip best.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+# Lag time constants tried, s (the fit is a 1-D search; 10 ms resolution is far below what the
+# tracker's noise lets a 2 s dwell resolve).
+LAG_GRID = np.round(np.arange(0.0, 2.0001, 0.01), 4)
+# Components of W the image measures (P's axes are parallel to W's): lateral x and depth z.
+IN_PLANE = (0, 2)
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The insertion axis as the bench's registration reports it, with its stated 1-sigma errors."""
+
+    entry: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    entry_sigma: float = 1e-3
+    direction_sigma_deg: float = 1.5
+
+
+@dataclass(frozen=True)
+class CalibrationInsertion:
+    """What the calibration insertion recorded: the encoder depth at every drive cycle, and the
+    tracked tip in W at the frames whose confidence passed (time, point)."""
+
+    encoder_t: np.ndarray          # (N,) s
+    encoder_depth: np.ndarray      # (N,) m
+    tip_t: np.ndarray              # (M,) s
+    tip_world: np.ndarray          # (M, 3) m
+
+    @classmethod
+    def from_lists(cls, encoder_t: Sequence[float], encoder_depth: Sequence[float],
+                   tip_t: Sequence[float], tip_world: Sequence[Sequence[float]]) -> "CalibrationInsertion":
+        return cls(np.asarray(encoder_t, float), np.asarray(encoder_depth, float), np.asarray(tip_t, float),
+                   np.asarray(tip_world, float).reshape(-1, 3))
+
+
+@dataclass(frozen=True)
+class NeedleCalibration:
+    """The needle calibration the controller is given."""
+
+    entry_point: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    lag_time: float                       # s
+    method: str                           # "registration" or "insertion"
+    samples: int = 0                      # tracked frames the insertion fitted
+    residual_rms: float | None = None     # m, in-plane residual of the fit
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def as_dict(self) -> dict:
+        return {"method": self.method, "entry_point_mm": [1e3 * v for v in self.entry_point],
+                "direction": list(self.direction), "lag_time_s": self.lag_time, "samples": self.samples,
+                "residual_rms_mm": None if self.residual_rms is None else 1e3 * self.residual_rms,
+                "notes": list(self.notes)}
+
+
+def from_registration(registration: Registration, lag_time: float, note: str = "") -> NeedleCalibration:
+    """The registration alone (no calibration insertion): the lag is the given prior."""
+    direction = np.asarray(registration.direction, float)
+    direction /= np.linalg.norm(direction)
+    return NeedleCalibration(tuple(float(v) for v in registration.entry), tuple(float(v) for v in direction),
+                             float(lag_time), "registration", notes=(note,) if note else ())
+
+
+def lag_filtered(t: np.ndarray, depth: np.ndarray, tau: float) -> np.ndarray:
+    """The cut length a first-order axial lag of time constant tau makes of the stage depth
+    (starting settled), sampled at the encoder times."""
+    if tau <= 0 or len(depth) == 0:
+        return depth.copy()
+    out = np.empty_like(depth)
+    out[0] = depth[0]
+    decay = np.exp(-np.diff(t) / tau)
+    for k in range(1, len(depth)):
+        out[k] = depth[k] + (out[k - 1] - depth[k]) * decay[k - 1]
+    return out
+
+
+def _fit_in_plane(s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares line p = a + b s for the in-plane components: (a, b, residual rms)."""
+    design = np.stack([np.ones_like(s), s], axis=1)
+    coeffs, *_ = np.linalg.lstsq(design, points, rcond=None)
+    residual = points - design @ coeffs
+    return coeffs[0], coeffs[1], float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
+
+
+def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_prior: float,
+                  min_samples: int = 20, min_travel: float = 1e-3) -> NeedleCalibration:
+    """The calibration from the insertion's record, the registration where the image cannot see.
+    Too few tracked frames or too little travel leaves the registration and `lag_prior` (and says so)."""
+    reg = from_registration(registration, lag_prior)
+    if len(record.tip_t) < min_samples:
+        return _fallback(reg, f"calibration insertion: {len(record.tip_t)} tracked frames (< {min_samples}); "
+                              "the registration is used and the lag is not identified")
+    travel = float(np.ptp(record.encoder_depth)) if len(record.encoder_depth) else 0.0
+    if travel < min_travel:
+        return _fallback(reg, f"calibration insertion: {travel * 1e3:.2f} mm of travel (< {min_travel * 1e3:g} mm); "
+                              "the registration is used and the lag is not identified")
+    points = record.tip_world[:, IN_PLANE]
+    best = None
+    for tau in LAG_GRID:
+        cut = np.interp(record.tip_t, record.encoder_t, lag_filtered(record.encoder_t, record.encoder_depth, tau))
+        a, b, rms = _fit_in_plane(cut, points)
+        if best is None or rms < best[0] - 1e-12:
+            best = (rms, float(tau), a, b, cut)
+    rms, tau, _, slope, cut = best
+    reg_direction = np.asarray(reg.direction)
+    reg_entry = np.asarray(reg.entry_point)
+    heading = slope / max(float(np.linalg.norm(slope)), 1e-12)
+    # the in-plane part of the unit direction keeps the registration's length; the elevation component
+    # (what the image cannot measure) stays the registration's
+    in_plane_length = float(np.sqrt(max(1.0 - reg_direction[1] ** 2, 0.0)))
+    direction = reg_direction.copy()
+    direction[list(IN_PLANE)] = in_plane_length * heading
+    direction /= np.linalg.norm(direction)
+    # intercept for the unit direction: the tip = entry + direction * cut length; the fitted slope's
+    # length (below 1 with axial loss) is left to the estimator's offset, as bending is
+    entry = reg_entry.copy()
+    entry[list(IN_PLANE)] = np.mean(points - np.outer(cut, direction[list(IN_PLANE)]), axis=0)
+    return NeedleCalibration(tuple(float(v) for v in entry), tuple(float(v) for v in direction), tau, "insertion",
+                             samples=int(len(record.tip_t)), residual_rms=rms)
+
+
+def _fallback(reg: NeedleCalibration, note: str) -> NeedleCalibration:
+    return NeedleCalibration(reg.entry_point, reg.direction, reg.lag_time, "registration", notes=(note,))

@@ -1,0 +1,65 @@
+"""The needle calibration fitted from a calibration insertion: the in-plane heading and intercept of
+the insertion axis and the lag time come from the tracked tip against the encoder depth; the
+elevation component the image cannot see stays the registration's."""
+import math
+
+import numpy as np
+import pytest
+
+from needle.control.calibration import (CalibrationInsertion, Registration, fit_insertion, from_registration,
+                                        lag_filtered)
+
+
+def _insertion(direction, entry, tau, noise=0.0, seed=0, stroke=3e-3, speed=2e-3, dwell=2.0, s0=0.02):
+    """Encoder depth at 270 Hz, the tip a first-order lag of it, observed at 30 frames/s with noise."""
+    dt = 1.0 / 270.0
+    t = np.arange(0.0, 0.3 + stroke / speed + dwell, dt)
+    depth = s0 + np.clip((t - 0.3) * speed, 0.0, stroke)
+    cut = lag_filtered(t, depth, tau)
+    frames = t[::9]
+    tip = np.asarray(entry) + np.outer(np.interp(frames, t, cut), direction)
+    tip += np.random.default_rng(seed).normal(scale=noise, size=tip.shape)
+    return CalibrationInsertion.from_lists(t, depth, frames, tip)
+
+
+def _tilted(direction, degrees, axis):
+    a = math.radians(degrees)
+    d = math.cos(a) * np.asarray(direction) + math.sin(a) * np.asarray(axis)
+    return d / np.linalg.norm(d)
+
+
+def test_fit_recovers_the_in_plane_heading_the_intercept_and_the_lag():
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    true_e = np.array([-0.06, 0.0, 0.03])
+    record = _insertion(true_d, true_e, tau=0.4, noise=2e-5)
+    # the registration is 2 deg off within the plane and 1 mm off in the entry
+    reg = Registration(tuple(true_e + [1e-3, 0.0, 0.0]), tuple(_tilted(true_d, 2.0, [-0.5, 0.0, 0.866])))
+    fitted = fit_insertion(record, reg, lag_prior=0.1)
+    angle = math.degrees(math.acos(np.clip(np.dot(fitted.direction, true_d), -1, 1)))
+    assert fitted.method == "insertion" and fitted.samples == len(record.tip_t)
+    assert angle < 0.4                                   # from 2 deg
+    assert fitted.lag_time == pytest.approx(0.4, abs=0.05)
+    # the predicted tip at the calibration depth is where the tip is
+    s = 0.02
+    assert np.linalg.norm(np.asarray(fitted.entry_point) + s * np.asarray(fitted.direction) - (true_e + s * true_d)) < 1e-4
+
+
+def test_elevation_component_is_the_registrations():
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    reg_d = _tilted(true_d, 1.5, [0.0, 1.0, 0.0])        # 1.5 deg out of the plane: the image cannot see it
+    record = _insertion(true_d, [-0.06, 0.0, 0.03], tau=0.3)
+    fitted = fit_insertion(record, Registration((-0.06, 0.0005, 0.03), tuple(reg_d)), lag_prior=0.0)
+    assert fitted.direction[1] == pytest.approx(reg_d[1], abs=1e-9)
+    assert fitted.entry_point[1] == pytest.approx(0.0005)
+    assert np.linalg.norm(fitted.direction) == pytest.approx(1.0)
+
+
+def test_too_few_tracked_frames_leave_the_registration_and_say_so():
+    true_d = np.array([1.0, 0.0, 0.0])
+    record = _insertion(true_d, [0.0, 0.0, 0.03], tau=0.4)
+    few = CalibrationInsertion(record.encoder_t, record.encoder_depth, record.tip_t[:5], record.tip_world[:5])
+    reg = Registration((0.0, 0.0, 0.03), (0.999, 0.0, 0.0447))
+    fitted = fit_insertion(few, reg, lag_prior=0.25)
+    assert fitted.method == "registration" and fitted.lag_time == 0.25
+    assert "5 tracked frames" in fitted.notes[0]
+    assert fitted.direction == from_registration(reg, 0.25).direction

@@ -1,0 +1,79 @@
+"""Metrics that mean what they say: the beam's visibility edge from the renderer's own visibility,
+losses timed from the visibility change, "n/a" re-acquisition for open loop, targeting over the final
+hold against the target where the tissue has it, overshoot, the suite's per-scenario tables."""
+import numpy as np
+import pytest
+
+from needle.drivers.sim.world import World, WorldConfig, visibility_edge, visibility_weight
+from needle.scenarios.metrics import hold_targeting, overshoot, tracking_losses
+from needle.scenarios.suite import table
+
+
+def test_visibility_edge_is_where_the_renderers_tip_stops_counting_as_visible():
+    world = World(WorldConfig(beam_half_width=1.5e-3, absent_below=0.25))
+    edge = world.visibility_edge
+    assert edge == pytest.approx(1.5e-3 * np.sqrt(0.75), rel=1e-6)          # about 1.3 mm
+    assert visibility_weight(edge * 0.999, 1.5e-3) >= 0.25 > visibility_weight(edge * 1.001, 1.5e-3)
+    assert visibility_edge(2e-3, 0.0) == 2e-3
+
+
+def _timeline(frames=100, dt=0.1):
+    return np.arange(frames) * dt
+
+
+def test_a_loss_is_timed_from_the_occluders_end_not_from_the_sweep_finding_the_tip():
+    t = _timeline()
+    absent = (t >= 2.0) & (t < 5.0)          # occluded 2-4 s, then out of the beam until the sweep finds it at 5 s
+    status = np.where((t >= 2.2) & (t < 5.3), "lost", "tracking")
+    [loss] = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),))
+    assert loss["cause"] == "occluded"
+    assert loss["visible_again_t"] == pytest.approx(4.0) and loss["in_beam_again_t"] == pytest.approx(5.0)
+    assert loss["detection_delay_s"] == pytest.approx(0.2)
+    assert loss["time_to_reacquire_s"] == pytest.approx(1.3)                 # from the occluder's end
+    assert loss["time_to_reacquire_after_in_beam_s"] == pytest.approx(0.3)
+
+
+def test_a_drift_loss_has_its_own_cause_and_open_loop_reacquires_nothing():
+    t = _timeline()
+    absent = (t >= 6.0) & (t < 6.5)
+    status = np.where((t >= 6.1) & (t < 6.8), "lost", "tracking")
+    [loss] = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),))
+    assert loss["cause"] == "out_of_beam" and loss["time_to_reacquire_s"] == pytest.approx(0.3)
+    [blind] = tracking_losses(t, absent, np.full(len(t), "tracking"), occlusions=(), tracks=False)
+    assert blind["time_to_reacquire_s"] == "n/a" and blind["time_to_reacquire_after_in_beam_s"] == "n/a"
+
+
+def test_hold_targeting_follows_the_moving_target_and_overshoot_is_measured():
+    t = _timeline(50)
+    modes = ["INSERT"] * 20 + ["TARGET_REACHED"] * 30
+    direction = np.array([1.0, 0.0, 0.0])
+    target0 = np.array([0.05, 0.0, 0.03])
+
+    def target_at(time):           # the tissue carries the target 1 mm along the path and back
+        return target0 + np.array([1e-3 * np.sin(2 * np.pi * time / 4.0), 0.0, 0.0])
+
+    # the tip slipped 0.6 mm past the target at t = 1.5 s, then sits on the target's rest point
+    tips = np.array([target0 + [(-1e-3 + 5e-5 * i) if i < 15 else (6e-4 if i < 20 else 0.0), 0, 0] for i in range(50)])
+    hold = hold_targeting(t, tips, modes, target_at, direction)
+    along = [1e3 * (tips[i] - target_at(t[i])) @ direction for i in range(20, 50)]
+    assert hold["frames"] == 30
+    assert hold["along_path_mean_mm"] == pytest.approx(np.mean(along))
+    assert hold["along_path_abs_max_mm"] == pytest.approx(np.max(np.abs(along)))
+    assert hold["along_path_abs_max_mm"] > 0.5          # the target moved away from the tip
+    assert overshoot(t, tips, modes, target_at, direction) == pytest.approx(
+        max(1e3 * (tips[i] - target_at(t[i])) @ direction for i in range(50)))
+
+
+def test_suite_table_has_one_table_per_scenario_and_a_summary():
+    def row(scenario, estimator, hold):
+        return {"scenario": scenario, "estimator": estimator, "end_reason": "target reached", "along_path_mm": hold,
+                "hold_along_mm": hold, "hold_along_max_mm": abs(hold) + 0.1, "overshoot_mm": 0.0, "in_beam_pct": 99.0,
+                "in_beam_outside_search_pct": 100.0, "search_pct": 2.0, "estimate_rms_mm": 0.2,
+                "reacquire_s": "n/a" if estimator == "open_loop" else 0.3, "drift_losses": 0, "limit_violations": 0,
+                "wall_s": 1.0}
+    rows = [row("a", "fused", 0.1), row("a", "open_loop", -0.5), row("b", "fused", -0.3), row("b", "open_loop", 0.7)]
+    text = table(rows)
+    assert "### a" in text and "### b" in text and "### over the suite" in text
+    summary = [line for line in text.splitlines() if line.startswith("| fused | 2 |")]
+    assert summary and "0.20" in summary[0]                          # median |hold along| of 0.1 and 0.3
+    assert "| open_loop |" in text and "n/a" in text
