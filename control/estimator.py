@@ -10,13 +10,20 @@ Measurements
   the last learned offset; its uncertainty grows only with the offset's random walk.
 - tip observation (pixel box centre): mapped pixel -> P -> W with the probe pose from the probe
   encoders *at the frame's acquisition time*; it measures the tip's lateral x and depth z in W.
-- elevation: a 2D image does not measure the tip's distance from the imaging plane. What an
-  accepted (confident) observation does tell us is that the tip lies inside the beam's slice, so we
-  add a pseudo-measurement p_y = probe_y with the variance of a uniform slice (thickness^2/12).
-  A run of misses tells us the tip has probably left the slice, on which side we cannot know; the
-  Gaussian cannot express "|y| > t/2", so on losing the tip we widen the elevation variance to the
-  slice thickness instead, which honestly reports that the estimator does not know y, and the
+- elevation: a 2D image does not show the tip's distance from the imaging plane, but the tip's echo
+  falls with it. Every plausible observation adds its echo and the probe's elevation to a window of
+  samples; once they locate the vertex of the echo's elevation profile (control/elevation.py: the
+  probe's sweep while searching, its dither while inserting), the fix is the elevation measurement,
+  with the fit's variance. Successive fixes share most of their samples, so the elevation variance
+  is not allowed below one fix's. Without a fix, what an accepted (confident) observation tells us is
+  that the tip lies inside the beam's slice: a pseudo-measurement p_y = probe_y with the variance
+  of a uniform slice (thickness^2/12), floored the same way. A run of misses tells us the tip has
+  probably left the slice, on which side we cannot know; the Gaussian cannot express "|y| > t/2",
+  so on losing the tip we widen the elevation variance to the slice thickness instead, and the
   supervisor then holds the needle and searches.
+- elevation drift: the fixes over the last few millimetres of insertion give the tip's elevation
+  drift per metre of insertion (bending with a rolled bevel); the prediction moves the tip (and its
+  offset) by it as the needle encoder advances.
 
 Trust: an observation is fused only if it can be the tip (control/plausibility.py: inside the region
 the encoder depth, the calibrated axis and the bending bound allow, and not in a plane the predicted
@@ -52,6 +59,8 @@ from needle.geometry import ImageGeometry
 from needle.perception.types import TipObservation
 
 from needle.control.config import ControlConfig
+from needle.control.elevation import (DriftFix, EchoSample, ElevationConfig, drift_rate, fit_elevation,
+                                      follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.model import AxialLag, ImagingModel, NeedleModel
 from needle.control.plausibility import Rejection, TipRegion, out_of_plane
@@ -96,6 +105,13 @@ class _FilterState:
     offset_ref: Optional[float] = None   # the track's reference offset (follows slowly, in travel), m
     ref_depth: float = 0.0               # needle depth at which offset_ref was last updated, m
     confirmed_depth: Optional[float] = None  # needle depth the last confirmed observation accounts for, m
+    echoes: tuple = ()                   # EchoSamples of the confirmed track within the elevation window
+    pending_echoes: tuple = ()           # EchoSamples of the current candidate streak
+    echo_peak: float = 0.0               # strongest echo of a fused observation, grey levels
+    curvature: Optional[float] = None    # prior of the echo parabola's curvature, grey levels / m^2
+    drift_fixes: tuple = ()              # DriftFixes over the last elevation.drift_travel of insertion
+    drift: float = 0.0                   # elevation drift per metre of insertion, m/m
+    elevation_fixed: bool = False        # the last fused observation had an elevation fix
 
 
 NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
@@ -113,9 +129,11 @@ class TipEstimator:
     """Feed encoder samples and tip observations as they arrive; ask for `estimate(t)`."""
 
     def __init__(self, config: ControlConfig, geometry: ImageGeometry | None = None,
-                 on_event: Optional[Callable[[Event], None]] = None):
+                 on_event: Optional[Callable[[Event], None]] = None,
+                 elevation: ElevationConfig | None = None):
         self.config = config
         self.cfg = config.estimator
+        self.elevation = elevation or ElevationConfig()
         self.needle = NeedleModel.from_config(config.needle)
         self.imaging = ImagingModel.from_config(config.probe, geometry)
         self.encoders = EncoderHistory(self.cfg.encoder_history)
@@ -213,7 +231,7 @@ class TipEstimator:
         return StateEstimate(t=t, tip_position=state.x[_P].copy(), tip_velocity=state.x[_V].copy(),
                              covariance=state.P[_P, _P].copy(), status=status,
                              kinematic_offset=state.x[_B].copy(),
-                             confirmed_depth=state.confirmed_depth)
+                             confirmed_depth=state.confirmed_depth, elevation_drift=state.drift)
 
     def status(self, t: float) -> TrackingStatus:
         return self._status(self._latest_state(t), t)
@@ -286,8 +304,15 @@ class TipEstimator:
         there (or was built from it), and fusing the same sample twice would be overconfident."""
         if t <= state.t:
             return state
-        state = self._predict(state, t)
         s, s_dot = self.encoders.at("needle", t)
+        if state.drift != 0.0:
+            # the tip (and so its offset from the kinematic tip) drifts in elevation as the needle advances
+            x = state.x.copy()
+            shift = state.drift * (s - self.encoders.at("needle", state.t)[0])
+            x[1] += shift
+            x[7] += shift
+            state = replace(state, x=x)
+        state = self._predict(state, t)
         z = np.concatenate([self.needle.kinematic_tip(s), self.needle.kinematic_velocity(s_dot)])
         x, P = kf_update(state.x, state.P, z, self._R_enc, self._H_enc)
         return replace(state, x=x, P=P)
@@ -336,9 +361,11 @@ class TipEstimator:
             streak = state.streak + 1 if consistent else 1
             mean = offset if offset is None or streak == 1 or state.candidate_offset is None else \
                 state.candidate_offset + (offset - state.candidate_offset) / streak
+            pending = (state.pending_echoes if streak > 1 else ()) + self._echo_sample(obs, z_world, depth)
             if streak < self.pcfg.confirm_observations:
                 return replace(state, streak=streak, candidate=sighting, candidate_offset=mean, rejections=0,
-                               misses=0), d2, Outcome.CANDIDATE
+                               misses=0, pending_echoes=pending), d2, Outcome.CANDIDATE
+            state = replace(state, pending_echoes=pending)
             smoothed = mean       # confirmed: the smoothed offset starts from the streak's mean
         else:
             smoothed = offset if offset is None or state.offset is None else \
@@ -347,15 +374,61 @@ class TipEstimator:
         if behind > self.blind_advance:
             return self._reject(state, obs, self._no_progress(behind))
         reference = self._follow_reference(state, smoothed, depth)
-        x, P = kf_update(state.x, state.P, z_world, R, self._H_img)
-        # Successive "inside the slice" pseudo-measurements are not independent (the tip sits at one
-        # elevation inside the slice for many frames), so averaging them must not shrink the
-        # elevation variance below that of one uniform slice.
-        self._widen_axis(P, 1, self._var_slice)
+        if state.confirmed:
+            echoes = state.echoes + self._echo_sample(obs, z_world, depth)
+        else:
+            echoes = state.echoes + state.pending_echoes
+        echoes = tuple(e for e in echoes if obs.t_acquired - e.t <= self.elevation.window)
+        elevation = self._elevation(state, echoes, depth)
+        z = z_world.copy()
+        # Successive elevation measurements are not independent (the same samples make many fixes; the
+        # tip sits at one elevation inside the slice for many frames), so averaging them must not shrink
+        # the elevation variance below that of one of them: one fix's variance, or the slice's (unless
+        # earlier fixes already know better; the offset's random walk then widens it as time passes).
+        # A fix vaguer than the slice (too little spread of probe elevations) is not used.
+        floor = min(self._var_slice, float(state.P[1, 1]))
+        fix = elevation["fix"]
+        fixed = fix is not None and fix.variance < self._var_slice
+        if fixed:
+            z[1] = fix.y
+            R[1, 1] = fix.variance
+            floor = min(floor, fix.variance) if state.elevation_fixed else fix.variance
+        x, P = kf_update(state.x, state.P, z, R, self._H_img)
+        self._widen_axis(P, 1, floor)
+        del elevation["fix"]
         return (replace(state, x=x, P=P, rejections=0, misses=0, last_accept=obs.t_acquired, lost_widened=False,
                         confirmed=True, streak=0, candidate=sighting, candidate_offset=None, offset=smoothed,
                         offset_ref=reference,
-                        ref_depth=depth, confirmed_depth=depth - max(0.0, behind)), d2, Outcome.ACCEPTED)
+                        ref_depth=depth, confirmed_depth=depth - max(0.0, behind), echoes=echoes,
+                        pending_echoes=(), elevation_fixed=fixed, **elevation),
+                d2, Outcome.ACCEPTED)
+
+    @staticmethod
+    def _echo_sample(obs: TipObservation, z_world: np.ndarray, depth: float) -> tuple:
+        echo = float(getattr(obs, "echo", float("nan")))
+        if not np.isfinite(echo):
+            return ()
+        return (EchoSample(obs.t_acquired, float(z_world[1]), float(depth), echo),)
+
+    def _elevation(self, state: _FilterState, echoes: tuple, depth: float) -> dict:
+        """The elevation fix of the window (or None) and what follows from it: the curvature prior, the
+        strongest echo, the drift fixes and the drift rate."""
+        cfg = self.elevation
+        peak = max([state.echo_peak] + [e.echo for e in echoes])
+        curvature = state.curvature
+        if curvature is None and peak > cfg.echo_floor:
+            curvature = prior_curvature(peak, self.imaging.slice_thickness / 2.0)
+        # the tip's elevation moves with the insertion along the calibrated axis and with the drift
+        rate = float(self.needle.direction[1]) + state.drift
+        fix = None if curvature is None else fit_elevation(echoes, curvature, rate, cfg)
+        fixes, drift = keep_recent(state.drift_fixes, depth, cfg), state.drift
+        if fix is not None:
+            curvature = follow_curvature(curvature, fix, cfg)
+            # the drift is that of the elevation offset from the kinematic tip
+            offset = fix.y - float(self.needle.kinematic_tip(depth)[1])
+            fixes = fixes + (DriftFix(depth, offset, fix.variance),)
+            drift = drift_rate(fixes, cfg)
+        return {"fix": fix, "echo_peak": peak, "curvature": curvature, "drift_fixes": fixes, "drift": drift}
 
     def _reject(self, state: _FilterState, obs: TipObservation, rejection: Rejection):
         self._rejections[id(obs)] = rejection

@@ -1,5 +1,8 @@
 """A stand-in for the learned tracker: ground truth plus the ways a real tracker goes wrong
-(pixel noise, dropouts, latency, outliers, losing the tip when it leaves the beam's slice).
+(pixel noise, dropouts, latency, outliers, losing the tip when it leaves the beam's slice), and,
+where `echo_peak` is set, the tip's echo contrast as an image would show it: falling from its peak
+to the tissue level at the slice edge, parabolically in grey levels (a log-compressed image of a
+Gaussian elevation beam).
 
 Used by the control tests and by comparisons that must isolate the controller from perception.
 Deterministic for a given seed.
@@ -28,6 +31,9 @@ class SimulatedTrackerConfig(StrictModel):
     outlier_distance: float = Field(60.0, gt=0, description="px")
     confidence: float = Field(0.9, gt=0, le=1, description="confidence when the tip is seen")
     miss_confidence: float = Field(0.05, ge=0, le=1, description="confidence when it is not")
+    echo_peak: float = Field(0.0, ge=0, description="tip echo contrast in the plane, grey levels (0: no echo "
+                                                     "reported, NaN)")
+    echo_noise: float = Field(3.0, ge=0, description="echo contrast noise, grey levels")
 
 
 @dataclass(frozen=True)
@@ -69,5 +75,17 @@ class SimulatedTracker:
             # a lost tracker still reports a box somewhere near its last belief
             centre, confidence = (u + 5 * noise[0], v + 5 * noise[1]), cfg.miss_confidence
         box = box_around(float(centre[0]), float(centre[1]), *cfg.box_size)
-        obs = TipObservation(t_acquired=t, box=box, confidence=confidence, latency=latency, frame_index=index)
+        obs = TipObservation(t_acquired=t, box=box, confidence=confidence, latency=latency, frame_index=index,
+                             echo=self._echo(tip_world, pose, kind))
         return SimulatedObservation(obs, kind, (u, v))
+
+    def _echo(self, tip_world: np.ndarray, pose: ProbePose, kind: str) -> float:
+        cfg = self.config
+        if cfg.echo_peak <= 0.0:
+            return float("nan")
+        noise = float(self.rng.normal(0.0, cfg.echo_noise))
+        if kind != "seen":
+            return abs(noise)          # the box is on tissue: no more than the speckle's own contrast
+        elevation = self.imaging.plane_offsets(tip_world, pose)[1]
+        r = elevation / (self.imaging.slice_thickness / 2.0)
+        return max(0.0, cfg.echo_peak * (1.0 - r * r)) + noise

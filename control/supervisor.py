@@ -2,6 +2,8 @@
 that fires them and says what each mode asks of the controller (an Intent).
 
 IDLE -> HOMING -> APPROACH -> INSERT -> TARGET_REACHED (hold) -> RETRACT -> IDLE
+TARGET_REACHED -> retarget (the tip fell short of the target during the hold, or, with the `back`
+       overshoot rule, went past it) -> INSERT
 INSERT -> TRACKING_LOST (needle brakes) -> SEARCH (probe sweeps around the predicted tip)
        -> reacquired -> INSERT
 any active mode -> FAULT -> QUICK_STOP -> (operator reset) -> IDLE
@@ -13,6 +15,10 @@ search. Insertion resumes only on a confirmed tip with budget left. Named stops 
 stop): TIP_UNCONFIRMED (the search, or the budget, ran out for `search_timeout`), TIP_UNREACHABLE (the
 probe cannot follow the predicted tip: a probe axis at its limit), TARGET_UNREACHABLE (the needle is
 at its depth limit short of the target). Every mode change is an Event.
+
+Elevation: while inserting, the probe leads the tip by the elevation drift the estimator has seen
+(per metre of insertion) and dithers a little in elevation, so the tip's echo samples both flanks of
+the beam profile (control/elevation.py); a search starts its sweep on the side the drift points to.
 """
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ from needle.events import Event, Fault, Severity
 from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
+from needle.control.elevation import ElevationConfig, dither
 from needle.control.model import AxialLag, NeedleModel, braking_distance
 from needle.control.reachability import Workspace
 from needle.control.types import StateEstimate, TrackingStatus
@@ -51,6 +58,7 @@ class Trigger(str, Enum):
     HOMED = "homed"                      # every axis reports homed
     APPROACH_DONE = "approach_done"      # probe in contact over the tip (seen and located), needle at its start depth, at rest
     TARGET_REACHED = "target_reached"    # along-path distance within tolerance, needle at rest
+    RETARGET = "retarget"                # during the hold the tip is off the target by more than retarget_tolerance
     TRACKING_LOST = "tracking_lost"      # lost longer than lost_timeout, or estimate too uncertain
     NEEDLE_STOPPED = "needle_stopped"    # the needle has braked to rest
     REACQUIRED = "reacquired"            # tracking again with a tight estimate
@@ -86,6 +94,7 @@ TRANSITIONS: tuple[tuple[Mode, Trigger, Mode], ...] = (
     (Mode.SEARCH, Trigger.SEARCH_TIMEOUT, Mode.FAULT),
     (Mode.SEARCH, Trigger.RETRACT, Mode.RETRACT),
     (Mode.TARGET_REACHED, Trigger.RETRACT, Mode.RETRACT),
+    (Mode.TARGET_REACHED, Trigger.RETARGET, Mode.INSERT),
     (Mode.RETRACT, Trigger.RETRACTED, Mode.IDLE),
     *((m, Trigger.FAULT, Mode.FAULT) for m in _FAULTABLE),
     (Mode.FAULT, Trigger.QUICK_STOP_ISSUED, Mode.QUICK_STOP),
@@ -128,9 +137,12 @@ def tip_sigma_max(estimate: StateEstimate) -> float:
 
 class Supervisor:
     def __init__(self, config: ControlConfig, on_event: Optional[Callable[[Event], None]] = None,
-                 geometry: ImageGeometry | None = None):
+                 geometry: ImageGeometry | None = None, elevation: ElevationConfig | None = None):
         self.config = config
         self.cfg = config.supervisor
+        self.elevation = elevation or ElevationConfig()
+        self._drift = 0.0          # the estimate's elevation drift per metre of insertion, m/m
+        self._search_side = 1.0    # +1: the sweep goes to +y first
         self.needle = NeedleModel.from_config(config.needle)
         self.target = np.asarray(self.cfg.target, float)
         self.mode = Mode.IDLE
@@ -160,6 +172,8 @@ class Supervisor:
     # ----------------------------------------------------------------- step
     def step(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> Intent:
         self._track_lag(t, stages)
+        if estimate is not None:
+            self._drift = float(estimate.elevation_drift)
         for trigger in self._triggers(t, stages, estimate):
             self._fire(t, trigger)
         return self.intent(t, stages, estimate)
@@ -177,6 +191,8 @@ class Supervisor:
             self._stops_reported.clear()
         if new is Mode.INSERT:
             self._lost_since = None
+        if new is Mode.SEARCH:
+            self._search_side = -1.0 if self._drift < 0.0 else 1.0
         self._emit(Event(t, SOURCE, "MODE_CHANGE", f"{old.value} -> {new.value} ({trigger.value})",
                          Severity.WARNING if new in (Mode.TRACKING_LOST, Mode.FAULT, Mode.QUICK_STOP)
                          else Severity.INFO, {"from": old.value, "to": new.value, "trigger": trigger.value}))
@@ -213,8 +229,7 @@ class Supervisor:
                 pass          # a named stop: its fault fires at the next step, the needle holds meanwhile
             elif self._needle_must_stop(t, estimate, stages):
                 fired.append(Trigger.TRACKING_LOST)
-            elif (self.remaining(estimate) <= cfg.target_tolerance
-                  and abs(stages.velocity["needle"]) <= cfg.settle_speed):
+            elif self.on_target(estimate) and abs(stages.velocity["needle"]) <= cfg.settle_speed:
                 fired.append(Trigger.TARGET_REACHED)
         elif mode is Mode.TRACKING_LOST and abs(stages.velocity["needle"]) <= cfg.stopped_speed:
             fired.append(Trigger.NEEDLE_STOPPED)
@@ -227,9 +242,12 @@ class Supervisor:
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip after searching {cfg.search_timeout:.1f} s; "
                                  "the needle does not advance again", stages)
                 fired.append(Trigger.SEARCH_TIMEOUT)
-        elif (mode is Mode.TARGET_REACHED and cfg.hold_time is not None
-              and t - self._entered >= cfg.hold_time):
-            fired.append(Trigger.RETRACT)
+        elif mode is Mode.TARGET_REACHED:
+            if cfg.hold_time is not None and t - self._entered >= cfg.hold_time:
+                fired.append(Trigger.RETRACT)
+            elif (estimate is not None and estimate.status is TrackingStatus.TRACKING
+                  and tip_sigma_max(estimate) <= cfg.max_tip_sigma and self.off_target(estimate)):
+                fired.append(Trigger.RETARGET)
         elif (mode is Mode.RETRACT and s <= cfg.retracted_depth
               and abs(stages.velocity["needle"]) <= cfg.settle_speed):
             fired.append(Trigger.RETRACTED)
@@ -240,6 +258,19 @@ class Supervisor:
         """Along-path distance from where the tip will settle to the target (negative: past it):
         with a first-order axial lag the tip still has the lag built up so far to catch up."""
         return self.needle.along_path_distance(estimate.tip_position, self.target) - self.lag
+
+    def on_target(self, estimate: StateEstimate) -> bool:
+        """Within target_tolerance short of the target; with the `back` overshoot rule not past it
+        by more either (the `forward` rule holds wherever the tip is once it is there or beyond)."""
+        remaining, tol = self.remaining(estimate), self.cfg.target_tolerance
+        return remaining <= tol and (self.cfg.overshoot_rule != "back" or remaining >= -tol)
+
+    def off_target(self, estimate: StateEstimate) -> bool:
+        """During the hold: short of the target by more than retarget_tolerance (a slip, tissue
+        motion), or, with the `back` rule, past it by more (forward only ever corrects forward, so a
+        tip past the target stays held there and the hold does not chatter)."""
+        remaining, tol = self.remaining(estimate), self.cfg.retarget_tolerance
+        return remaining > tol or (self.cfg.overshoot_rule == "back" and remaining < -tol)
 
     @property
     def lag(self) -> float:
@@ -367,6 +398,9 @@ class Supervisor:
             advance = not self._needle_must_stop(t, estimate, stages)
             target_depth = s + self.remaining(estimate)
             bounds = (0.0, cfg.insertion_speed if advance else 0.0)
+            tau = dt * np.arange(1, horizon + 1)
+            lead = float(estimate.elevation_drift) * max(0.0, stages.velocity["needle"]) * tau
+            offsets[:, 1] = lead + dither(t + tau, self.elevation)
         elif mode is Mode.RETRACT:
             target_depth, bounds = 0.0, (-cfg.retract_speed, 0.0)
         elif mode is Mode.SEARCH:
@@ -375,8 +409,9 @@ class Supervisor:
                       self.target, advance)
 
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
-        """Sweep around the predicted tip: elevation back and forth with an amplitude that grows
-        from the slice half-width to the configured maximum, lateral at half that rate."""
+        """Sweep around the predicted tip: elevation back and forth (first to the side the drift points
+        to) with an amplitude that grows from the slice half-width to the configured maximum, lateral
+        at half that rate."""
         amp_x, amp_y, _ = self.cfg.search_amplitude
         period = self.cfg.search_period
         half_slice = self.config.probe.slice_thickness / 2.0
@@ -384,4 +419,4 @@ class Supervisor:
         ay = half_slice + (amp_y - half_slice) * growth if amp_y > half_slice else amp_y * np.ones_like(tau)
         ax = amp_x * growth
         phase = 2.0 * np.pi * tau / period
-        return np.stack([ax * np.sin(0.5 * phase), ay * np.sin(phase)], axis=1)
+        return np.stack([ax * np.sin(0.5 * phase), self._search_side * ay * np.sin(phase)], axis=1)

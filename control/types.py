@@ -32,6 +32,8 @@ class StateEstimate:
     # needle depth the last confirmed tip observation accounts for, m; None: no confirmed tip yet.
     # The needle may advance at most supervisor.blind_advance beyond it.
     confirmed_depth: Optional[float] = None
+    # the tip's elevation drift per metre of insertion (bending with a rolled bevel), m/m; 0: none seen
+    elevation_drift: float = 0.0
 
     @property
     def sigma(self) -> np.ndarray:

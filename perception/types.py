@@ -23,7 +23,9 @@ class TipObservation:
     `tip` = (u, v) = the box centre, `confidence` in [0, 1] (drops when the tip is not visible; for the
     learned tracker the calibrated probability that the tip is within its checkpoint's correctness radius),
     `raw_confidence` = the uncalibrated score (NaN where a tracker has none), `status` one of
-    TRACK_STATUSES, `latency` = seconds of tracker compute (arrival = t_acquired + latency)."""
+    TRACK_STATUSES, `latency` = seconds of tracker compute (arrival = t_acquired + latency), `echo` =
+    the tip's echo contrast around `tip`, grey levels above the local tissue level (perception/echo.py; NaN
+    where not measured): it falls with the tip's distance from the imaging plane."""
 
     t_acquired: float
     box: tuple[float, float, float, float]
@@ -32,6 +34,7 @@ class TipObservation:
     frame_index: int = -1
     raw_confidence: float = math.nan
     status: TrackStatus = "tracking"
+    echo: float = math.nan
 
     @property
     def tip(self) -> tuple[float, float]:

@@ -3,7 +3,9 @@
 
 All give `init(frame, box)`, `observe(frame) -> TipObservation` and `recentre(box)`: when the
 estimator has lost the tip, the runner moves the tracker's search region to where the estimate
-predicts the tip (the template and the motion history stay)."""
+predicts the tip (the template and the motion history stay). Every observation carries the tip's
+echo measured in its frame around the tracked tip (perception/echo.py), which the estimator uses to
+locate the tip in elevation."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -13,7 +15,16 @@ import numpy as np
 from needle.control.model import ImagingModel
 from needle.control.simulated_tracker import SimulatedTracker
 from needle.errors import UserError
+from needle.perception.echo import tip_echo
 from needle.perception.types import TipObservation
+
+
+def with_echo(observation: TipObservation, frame) -> TipObservation:
+    """The observation with the tip's echo measured in its frame around the tracked tip."""
+    image = getattr(frame, "image", None)
+    if image is None:
+        return observation
+    return replace(observation, echo=tip_echo(image, *observation.tip))
 
 
 class ImageTracker:
@@ -27,7 +38,7 @@ class ImageTracker:
         self.tracker.init(frame, box)
 
     def observe(self, frame) -> TipObservation:
-        return self.tracker.track(frame)
+        return with_echo(self.tracker.track(frame), frame)
 
     def recentre(self, box) -> None:
         recentre = getattr(self.tracker, "recentre", None)
@@ -51,10 +62,11 @@ class TruthTracker:
         truth = self.world.ground_truth()
         result = self.tracker.observe(frame.t_acquired, np.asarray(truth.tip_world), self.world.probe_pose(),
                                       index=frame.index)
+        observation = with_echo(result.observation, frame)
         if truth.absent and result.kind == "seen":
             # shadowed or occluded: the image shows no tip, so the tracker finds none
-            return replace(result.observation, confidence=self.tracker.config.miss_confidence)
-        return result.observation
+            return replace(observation, confidence=self.tracker.config.miss_confidence)
+        return observation
 
     def recentre(self, box) -> None:
         pass

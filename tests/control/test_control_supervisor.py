@@ -68,6 +68,9 @@ def take(mode, trigger, config=CFG):
         sup.step(t, rest, tip)
     elif trigger is Trigger.SEARCH_TIMEOUT:
         sup.step(t + cfg.search_timeout + 0.01, rest, estimate(t, kinematic_tip(0.02), status=TrackingStatus.LOST))
+    elif trigger is Trigger.RETARGET:
+        short = np.asarray(cfg.target) - np.asarray(config.needle.direction) * 2.0 * cfg.retarget_tolerance
+        sup.step(t, rest, estimate(t, short))
     elif trigger is Trigger.RETRACTED:
         sup.step(t, stages(needle=0.0), tip)
     elif trigger is Trigger.FAULT:

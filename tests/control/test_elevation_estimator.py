@@ -1,0 +1,120 @@
+"""The estimator locates the tip in elevation from its echo while the probe follows the estimate
+with a small dither, follows an out-of-plane drift, and the supervisor leads the probe by the drift
+and starts a search on the side it points to."""
+from __future__ import annotations
+
+import numpy as np
+
+from needle.perception.types import TipObservation
+
+from needle.control.config import ControlConfig
+from needle.control.elevation import ElevationConfig, dither
+from needle.control.estimator import TipEstimator
+from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
+from needle.control.supervisor import Mode, StageState, Supervisor
+from needle.control.types import StateEstimate, TrackingStatus
+
+DT = 0.004
+FRAME_EVERY = 8
+ECHO = SimulatedTrackerConfig(echo_peak=200.0)
+AXES = ("needle", "probe_x", "probe_y", "probe_z")
+
+
+def follow_estimate(Plant, seconds, tracker, speed=0.002, entry_error=(0.0, 0.0, 0.0), elevation_drift=0.0):
+    """Insert at `speed`; the probe follows the *estimate* (lateral, and elevation plus the dither),
+    as the MPC would. Per frame: (t, true tip, estimate, probe elevation)."""
+    config = ControlConfig()
+    plant = Plant(config, bending=0.0, entry_error=entry_error, elevation_drift=elevation_drift, axial_lag=0.0)
+    est = TipEstimator(config)
+    sim = SimulatedTracker(tracker, plant.imaging, seed=0)
+    elevation = ElevationConfig()
+    in_flight: list[TipObservation] = []
+    records = []
+    estimate = None
+    start = plant.needle.kinematic_tip(0.02)          # the probe starts over the calibrated tip
+    for axis, value in (("needle", 0.02), ("probe_x", start[0]), ("probe_y", start[1])):
+        plant.axes[axis].reset(float(value))
+    for k in range(int(seconds / DT)):
+        t = plant.t
+        plant.axes["needle"].command(0.02 + speed * t, speed)
+        if estimate is not None:
+            plant.axes["probe_x"].command(float(estimate.tip_position[0]))
+            plant.axes["probe_y"].command(float(estimate.tip_position[1] + dither(t, elevation)))
+        plant.step(DT)
+        for sample in plant.encoder_samples():
+            est.add_encoder(sample)
+        if k % FRAME_EVERY == 0:
+            in_flight.append(sim.observe(plant.t, plant.true_tip(), plant.probe_pose(), index=k).observation)
+        for obs in [o for o in in_flight if o.t_arrival <= plant.t + 1e-12]:
+            in_flight.remove(obs)
+            est.add_observation(obs, now=plant.t)
+        if k % FRAME_EVERY == 0 and k > 0:
+            estimate = est.estimate(plant.t)
+            records.append((plant.t, plant.true_tip(), estimate, plant.axes["probe_y"].position))
+    return records
+
+
+def elevation_errors(records, after):
+    return np.array([abs(e.tip_position[1] - truth[1]) for t, truth, e, _ in records if t >= after])
+
+
+def test_echo_finds_a_tip_that_starts_off_the_plane(plant_cls):
+    """The tip is 0.7 mm out of the plane the calibration predicts: without echoes the estimate stays
+    pinned to the probe's plane (and the probe to it), with them both move onto the tip."""
+    records = follow_estimate(plant_cls, 3.0, ECHO, entry_error=(0.0, 0.7e-3, 0.0))
+    assert elevation_errors(records, after=2.0).max() < 0.1e-3
+    blind = follow_estimate(plant_cls, 3.0, SimulatedTrackerConfig(), entry_error=(0.0, 0.7e-3, 0.0))
+    assert elevation_errors(blind, after=2.0).min() > 0.4e-3
+
+
+def test_follows_an_out_of_plane_drift_and_estimates_its_rate(plant_cls):
+    """0.1 mm out of plane per mm of insertion, 8 mm inserted: the tip never leaves the slice."""
+    in_plane_at_start = (0.0, -0.1 * 0.02, 0.0)     # the plant's drift counts from s = 0
+    records = follow_estimate(plant_cls, 4.0, ECHO, entry_error=in_plane_at_start, elevation_drift=0.1)
+    half_slice = ControlConfig().probe.slice_thickness / 2.0
+    off_plane = np.array([abs(truth[1] - probe_y) for _, truth, _, probe_y in records])
+    assert off_plane.max() < 0.5 * half_slice
+    assert elevation_errors(records, after=2.0).max() < 0.15e-3
+    assert abs(records[-1][2].elevation_drift - 0.1) < 0.03
+    blind = follow_estimate(plant_cls, 4.0, SimulatedTrackerConfig(), entry_error=in_plane_at_start,
+                            elevation_drift=0.1)
+    # without echoes the probe stays where the tip was: it falls behind by nearly all of the drift
+    assert max(abs(truth[1] - probe_y) for _, truth, _, probe_y in blind) > 0.7e-3
+
+
+def _estimate(t, drift, status=TrackingStatus.TRACKING):
+    config = ControlConfig()
+    tip = np.asarray(config.needle.entry_point) + 0.02 * np.asarray(config.needle.direction)
+    return StateEstimate(t, tip, np.zeros(3), np.eye(3) * 1e-8, status, confirmed_depth=1.0,
+                         elevation_drift=drift)
+
+
+def _stages(needle_velocity=0.0):
+    velocity = {a: 0.0 for a in AXES}
+    velocity["needle"] = needle_velocity
+    return StageState({"needle": 0.02, "probe_x": 0.0, "probe_y": 0.0, "probe_z": 0.0}, velocity)
+
+
+def test_search_starts_on_the_side_the_drift_points_to():
+    for drift, side in ((-0.1, -1.0), (0.1, 1.0), (0.0, 1.0)):
+        sup = Supervisor(ControlConfig())
+        sup.mode = Mode.TRACKING_LOST
+        intent = sup.step(1.0, _stages(), _estimate(1.0, drift, TrackingStatus.LOST))
+        assert sup.mode is Mode.SEARCH
+        first = intent.probe_offsets[:, 1]
+        assert np.sign(first[0]) == side and np.all(np.sign(first) == side)
+
+
+def test_inserting_probe_dithers_and_leads_by_the_drift():
+    config = ControlConfig()
+    elevation = ElevationConfig()
+    offsets = []
+    for drift in (0.0, 0.2):
+        sup = Supervisor(config, elevation=elevation)
+        sup.mode = Mode.INSERT
+        offsets.append(sup.step(1.0, _stages(needle_velocity=0.002), _estimate(1.0, drift)).probe_offsets[:, 1])
+    still, leading = offsets
+    tau = config.mpc.dt * np.arange(1, config.mpc.horizon + 1)
+    np.testing.assert_allclose(still, dither(1.0 + tau, elevation))
+    np.testing.assert_allclose(leading - still, 0.2 * 0.002 * tau)
+    assert np.ptp(still) > 0.0 and np.abs(still).max() <= elevation.dither_amplitude
