@@ -266,3 +266,39 @@ def test_e35_drives_in_their_own_process_over_udp_multicast(multicast_bus):
             bus.close()
         peers.terminate()
         peers.wait(timeout=5)
+
+
+def test_a_csp_drive_on_its_own_clock_catches_up_after_an_early_sync(channel, monkeypatch):
+    """Why the master sends each SYNC at its deadline: the e35 interpolates each setpoint over the
+    communication period by its own clock, so a SYNC that comes early starts the next segment with
+    part of the last still to go, and the axis then moves faster than the setpoints do."""
+    from types import SimpleNamespace
+
+    rack = E35Rack([31], interface="virtual", channel=channel).start()
+    drive = rack.drives[31]
+    clock = [100.0]
+    monkeypatch.setattr(peer, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    period, step = 0.02, 100                      # counts per SYNC: 5 mm/s at 2e5 counts/m
+    try:
+        drive._store(0x60C2, 20, 1)
+        drive._store(0x60C2, -3, 2)
+        drive._store(0x6060, 8)                   # CSP
+        drive.node.nmt.state = "OPERATIONAL"
+
+        def sync(interval: float, controlword: int = 0x0F, target: int | None = None) -> float:
+            drive._store(0x6040, controlword)
+            drive._store(0x607A, int(drive.position) if target is None else target)
+            clock[0] += interval
+            drive._on_sync(0x80, b"", clock[0])
+            return drive.velocity * period / step     # speed over the setpoints' speed
+
+        sync(period, 0x06)
+        sync(period)
+        assert drive.state == "operation enabled"
+        target = int(drive.position)
+        regular = [sync(period, target=(target := target + step)) for _ in range(6)]
+        assert regular[2:] == pytest.approx([1.0] * 4)         # SYNCs at the period: the setpoints' speed
+        early = [sync(interval, target=(target := target + step)) for interval in (period - 0.003, period, period)]
+        assert early[0] == pytest.approx(1.0) and early[1] == pytest.approx(1.15)   # 3 ms early: 15 % faster
+    finally:
+        rack.close()
