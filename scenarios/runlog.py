@@ -19,8 +19,10 @@ from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 from mcap.exceptions import McapError
+import zstandard
 from mcap.reader import StreamReader
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Chunk, Message
+from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from needle.errors import DataError, UserError
@@ -158,25 +160,76 @@ class RunLog:
         self.close()
 
 
+MAX_CHUNK_BYTES = 32 * 2**20   # decompressed size of one chunk; the writer closes chunks at 256 KiB
+
+
+class LogDamagedError(DataError):
+    """The log is damaged before its end (a checksum or a record does not hold): what follows the
+    damage cannot be trusted, so the log is not read past it."""
+
+
 def read_run_log(path: str | Path) -> Iterator[LogRecord]:
     """Every readable message, in file order. A file cut short by a crash ends at its last complete
-    record (what was flushed is kept); a file that is not MCAP at all is a DataError."""
+    record (what was flushed is kept); a file that is not MCAP at all is a DataError, and one damaged
+    before its end (a chunk whose checksum fails, a record that does not parse while more bytes
+    follow, a chunk larger than MAX_CHUNK_BYTES once decompressed) is a LogDamagedError naming the
+    byte offset and how many messages were read before it."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise DataError(f"{path}: no run log there")
+    if not path.is_file():
+        raise DataError(f"{path}: the run log is not a regular file")
+    size = path.stat().st_size
     topics: dict[int, str] = {}
+    messages = 0
     with open(path, "rb") as handle:
         try:
-            reader = StreamReader(handle, skip_magic=False)
-            for record in reader.records:
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                elif isinstance(record, Message):
-                    yield LogRecord(topics.get(record.channel_id, "?"), record.log_time * 1e-9,
-                                    json.loads(record.data))
-                elif isinstance(record, Schema):
-                    continue
-        except (McapError, EOFError, ValueError, struct.error, json.JSONDecodeError) as exc:
+            reader = StreamReader(handle, skip_magic=False, emit_chunks=True, validate_crcs=True,
+                                  record_size_limit=size)
+            for top in reader.records:
+                for record in _chunk_records(top) if isinstance(top, Chunk) else (top,):
+                    if isinstance(record, Channel):
+                        topics[record.id] = record.topic
+                    elif isinstance(record, Message):
+                        payload = json.loads(record.data)
+                        messages += 1
+                        yield LogRecord(topics.get(record.channel_id, "?"), record.log_time * 1e-9, payload)
+        except (McapError, EOFError, ValueError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
+                MemoryError, OverflowError) as exc:
+            at = handle.tell()
             if not topics:
                 raise DataError(f"{path}: not a readable MCAP run log ({exc})") from None
-            return  # truncated tail (crash before the last flush): the rest is intact
+            if at >= size and not isinstance(exc, (CRCValidationError, _ChunkTooLarge)):
+                return  # truncated tail (crash before the last flush): the rest is intact
+            raise LogDamagedError(f"{path}: damaged near byte {at} of {size} ({exc}); {messages} messages "
+                                  "read before it") from None
+
+
+class _ChunkTooLarge(McapError):
+    pass
+
+
+def _chunk_records(chunk: Chunk) -> list:
+    """The records of one chunk, decompressed with a bound (a zstd frame may claim any size: a few
+    kilobytes can expand to gigabytes) and checked against the chunk's CRC."""
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise _ChunkTooLarge(f"a chunk claims {chunk.uncompressed_size} bytes decompressed, above the "
+                             f"{MAX_CHUNK_BYTES}-byte limit")
+    if chunk.compression == "zstd":
+        stream = zstandard.ZstdDecompressor().stream_reader(chunk.data)
+        parts, total = [], 0
+        while total <= chunk.uncompressed_size:
+            part = stream.read(chunk.uncompressed_size + 1 - total)
+            if not part:
+                break
+            parts.append(part)
+            total += len(part)
+        data = b"".join(parts)
+        if len(data) != chunk.uncompressed_size:
+            raise _ChunkTooLarge(f"a chunk decompresses to {'more' if len(data) > chunk.uncompressed_size else 'fewer'}"
+                                 f" bytes than the {chunk.uncompressed_size} it declares")
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise McapError(f"chunk compression {chunk.compression!r}: this log writer only writes zstd")
+    return breakup_chunk(dataclasses.replace(chunk, compression="", data=data), validate_crc=True)

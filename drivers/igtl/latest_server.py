@@ -1,7 +1,10 @@
 """An OpenIGTLink (TCP) server for any number of clients, where only the newest message of each
 device waits to be sent: a client that connects late, or reads slowly, gets the current tip and
 status, never a backlog of old ones. A client that stops reading for `idle_timeout` seconds while
-data waits for it, or that closes, is dropped; the others are not held up by it.
+data waits for it, or that closes, is dropped; the others are not held up by it. At most
+`max_clients` are connected at once (each holds a socket); when one more connects, the client that
+has gone longest without taking data is dropped to make room, so an idle client never holds a place
+that a working one needs.
 
 Publishing never blocks: it replaces the waiting message of that device for every client and wakes
 the server thread, which alone touches the sockets (non-blocking, one selector).
@@ -28,8 +31,11 @@ class _Client:
 
 
 class LatestMessageServer:
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, idle_timeout: float = 5.0):
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, idle_timeout: float = 5.0, max_clients: int = 8):
+        if max_clients < 1:
+            raise ValueError("max_clients must be >= 1")
         self.idle_timeout = idle_timeout
+        self.max_clients = max_clients
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -108,6 +114,14 @@ class LatestMessageServer:
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with self._lock:
+            full = len(self._clients) >= self.max_clients
+            # the longest without taking data; among equals, the longest connected (dicts keep order)
+            stalest = min(self._clients, key=lambda s: self._clients[s].progress) if full else None
+        if stalest is not None:
+            idle = time.monotonic() - self._clients[stalest].progress
+            self._drop(stalest, f"made room for a new client (max_clients {self.max_clients}); "
+                                f"it had taken no data for {idle:.1f} s")
         with self._lock:
             # the current value of each device, not what was published before it
             self._clients[sock] = _Client(address, dict(self._latest))

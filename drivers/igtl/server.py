@@ -37,6 +37,8 @@ class IgtlServerConfig(StrictModel):
     send_image: bool = False
     mode_device: str = Field("ControllerMode", description="STRING with the supervisor's mode during a run")
     idle_timeout: float = Field(5.0, gt=0, description="s a client may leave data unread before it is dropped")
+    max_clients: int = Field(8, ge=1, le=64, description="clients served at once; one more connecting drops "
+                                                         "the one that has gone longest without taking data")
 
 
 class BoundIgtlServer(pyigtl.OpenIGTLinkServer):
@@ -89,7 +91,8 @@ class TipPublisher:
 
     def __init__(self, config: IgtlServerConfig | None = None):
         self.config = config or IgtlServerConfig()
-        self.server = LatestMessageServer(self.config.host, self.config.port, self.config.idle_timeout)
+        self.server = LatestMessageServer(self.config.host, self.config.port, self.config.idle_timeout,
+                                          self.config.max_clients)
         self.sent = 0
 
     @property
