@@ -151,6 +151,9 @@ def _track(tracker, frames, init_box, max_frames, fps, video_path, sequence) -> 
     overlay = None
     rows = []
     truth = sequence.boxes if sequence is not None else None
+    # the video is written under a temporary name and renamed when complete (never a cut file)
+    partial = None if video_path is None else video_path.with_name(f".{video_path.stem}.partial{video_path.suffix}")
+    complete = False
     try:
         for count, frame in enumerate(frames):
             if max_frames is not None and count >= max_frames:
@@ -169,13 +172,18 @@ def _track(tracker, frames, init_box, max_frames, fps, video_path, sequence) -> 
                 if overlay is None:
                     from needle.commands.track_overlay import TrackOverlay
                     try:
-                        overlay = TrackOverlay(video_path, frame.image.shape[:2], fps)
+                        overlay = TrackOverlay(partial, frame.image.shape[:2], fps)
                     except OSError as exc:
                         raise UserError(f"{exc} (OpenCV has no mp4v encoder here); pass --no-video") from None
                 overlay.add_track(frame.image, count, truth[count] if truth is not None else None, row)
+        complete = True
     finally:
         if overlay is not None:
             overlay.close()
+            if complete and partial.is_file():
+                partial.replace(video_path)
+            else:
+                partial.unlink(missing_ok=True)
     return rows
 
 
