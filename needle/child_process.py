@@ -38,6 +38,30 @@ def serve(conn, handlers: dict[str, Callable[..., tuple]]) -> None:
             conn.send(error_reply(traceback.format_exc(limit=3)))
 
 
+TERM_GRACE_S = 5.0     # s a child outlives a SIGTERM, so that its parent can first stop the run safely
+
+
+def _child_main(target: Callable, conn, *args) -> None:
+    """Stop signals are for the parent, which stops the run safely and then closes its helpers over
+    the pipe; Ctrl-C (SIGINT) and SIGHUP reach the whole process group, and a child that died first
+    would turn a clean stop into a fault. So the child ignores them, and ends TERM_GRACE_S after a
+    SIGTERM (`kill -- -PGID`, or multiprocessing ending a daemon child). An orphan ends when its pipe closes."""
+    import os
+    import signal
+    import threading
+
+    def end_later(signum, frame) -> None:
+        timer = threading.Timer(TERM_GRACE_S, os._exit, (128 + signum,))
+        timer.daemon = True        # a child that finishes sooner is not held up by it
+        timer.start()
+
+    for name in ("SIGINT", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, end_later)
+    target(conn, *args)
+
+
 class ChildProcess:
     def __init__(self, target: Callable, args: tuple, name: str, failure: type[Exception],
                  user_failure: type[Exception] | None = None):
@@ -47,7 +71,8 @@ class ChildProcess:
         self.failure = failure
         self.user_failure = user_failure or failure
         self._conn, self._child_conn = SPAWN.Pipe()
-        self.process = SPAWN.Process(target=target, args=(self._child_conn, *args), name=name, daemon=True)
+        self.process = SPAWN.Process(target=_child_main, args=(target, self._child_conn, *args), name=name,
+                                     daemon=True)
 
     def start(self) -> None:
         self.process.start()

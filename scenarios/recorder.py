@@ -17,6 +17,7 @@ import numpy as np
 
 from needle.drivers.types import AXES
 from needle.events import Event, Fault
+from needle.scenarios.run_folder import claim
 from needle.scenarios.runlog import LOG_NAME, LogStorageError, RunLog, to_plain
 
 METRICS = "metrics.json"
@@ -28,12 +29,18 @@ SCENARIO = "scenario.json"
 class RunRecorder:
     def __init__(self, out: Path, scenario, control_config, world):
         self.out = Path(out)
-        self.out.mkdir(parents=True, exist_ok=True)
         self.scenario = scenario
         self.control_config = control_config
         self.world = world
-        (self.out / SCENARIO).write_text(json.dumps({"scenario": scenario.model_dump(mode="json"),
-                                                     "control": control_config.model_dump(mode="json")}, indent=2))
+        settings = json.dumps({"scenario": scenario.model_dump(mode="json"),
+                               "control": control_config.model_dump(mode="json")}, indent=2)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            # the claim: scenario.json created exclusively, before anything else is written here
+            with claim(self.out / SCENARIO) as handle:
+                handle.write(settings)
+        except OSError as exc:
+            raise LogStorageError(f"{self.out}: cannot write the run folder ({exc.strerror or exc})") from None
         self.log = RunLog(self.out / LOG_NAME, metadata={"scenario": scenario.model_dump(mode="json"),
                                                           "control": control_config.model_dump(mode="json"),
                                                           "seed": scenario.seed})
@@ -59,8 +66,10 @@ class RunRecorder:
             return
         try:
             action(*args)
-        except LogStorageError as error:
-            self._storage_error = error
+        except (LogStorageError, OSError) as error:     # the log, or the video beside it
+            self._storage_error = error if isinstance(error, LogStorageError) else \
+                LogStorageError(f"{self.out / VIDEO}: writing failed ({error.strerror or error})")
+            error = self._storage_error
             if self.on_storage_error is not None:
                 self.on_storage_error(error)
 
@@ -141,7 +150,7 @@ class RunRecorder:
         if observation is not None:
             self._write("tracker/observation", observation.t_acquired, observation)
         if self.scenario.output.video and frame is not None and self.frames % self.scenario.output.video_every == 0:
-            self._overlay(frame, observation, step, truth, est_px, sigma)
+            self._guarded(self._overlay, frame, observation, step, truth, est_px, sigma)
 
     def _overlay(self, frame, observation, step, truth, est_px, sigma) -> None:
         from needle.scenarios.overlay import OverlayVideo
@@ -152,27 +161,42 @@ class RunRecorder:
 
     # ---------------------------------------------------------------- close
     def close(self, end_reason: str) -> dict:
+        """End record, log, metrics.json, report.png: each written if the storage still takes it. When
+        something could not be written, a LogStorageError (one line) says what, after the rest is done."""
         from needle.scenarios.metrics import run_metrics
         from needle.scenarios.report import write_report
 
+        lost: list[str] = []
         if self._video is not None:
-            self._video.close()
+            try:
+                self._video.close()
+            except OSError as error:
+                lost.append(f"{VIDEO} ({error.strerror or error})")
         metrics = run_metrics(self, end_reason)
-        if self._storage_error is not None:
-            metrics["log_storage_error"] = str(self._storage_error)
         self._write("run/end", self.series["t"][-1] if self.series.get("t") else 0.0,
                     {"end_reason": end_reason})
         try:
             self.log.close()
         except LogStorageError as error:
-            if self._storage_error is None:
-                raise
             # the tail could not be written: the file ends at its last good flush (read_run_log reads it)
+            self._storage_error = self._storage_error or error
+        if self._storage_error is not None:
+            metrics["log_storage_error"] = str(self._storage_error)
+            lost.insert(0, f"{LOG_NAME} after its last flush ({self._storage_error})")
+        writing = METRICS
         try:
             (self.out / METRICS).write_text(json.dumps(to_plain(metrics), indent=2, allow_nan=False) + "\n")
+            writing = REPORT
+            write_report(self, metrics, self.out / REPORT)
         except OSError as error:
-            if self._storage_error is None:
-                raise LogStorageError(f"{self.out / METRICS}: cannot write ({error.strerror})") from None
-            return metrics
-        write_report(self, metrics, self.out / REPORT)
+            try:
+                (self.out / writing).unlink(missing_ok=True)   # no half-written file that looks complete
+            except OSError:
+                pass
+            lost.append(f"{METRICS} and {REPORT}" if writing == METRICS else REPORT)
+            lost[-1] += f" ({error.strerror or error})"
+        # a log that failed during the run is already its LOG_STORAGE fault (in metrics.json); anything
+        # else that could not be written is said here, in one line
+        if lost and (self._storage_error is None or len(lost) > 1):
+            raise LogStorageError(f"{self.out}: the run ended ({end_reason}), but the storage refused: {'; '.join(lost)}")
         return metrics

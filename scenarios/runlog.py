@@ -145,13 +145,14 @@ class RunLog:
         if self._sync_thread is not None:
             self._sync_thread.join()
         try:
-            self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            try:
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()      # flushes what is buffered: on a full disk this raises too
         except OSError as exc:
             raise LogStorageError(f"{self.path}: finishing the run log failed ({exc.strerror or exc})") from None
-        finally:
-            self._file.close()
 
     def __enter__(self) -> "RunLog":
         return self

@@ -47,6 +47,7 @@ from needle.scenarios.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
 from needle.scenarios.target_tracking import TissueTarget
 from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
+from needle.scenarios.stop_signals import uninterrupted
 from needle.scenarios.trackers import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
@@ -272,20 +273,21 @@ class ClosedLoopRun:
                 if t >= scenario.clock.duration:
                     end_reason = "duration"
                     break
-        except KeyboardInterrupt:
-            end_reason = "interrupted by the operator"
-            self.stages.quick_stop("operator interrupt")
+        except KeyboardInterrupt as interrupt:      # Ctrl-C, or SIGTERM / SIGHUP (scenarios/stop_signals.py)
+            end_reason = str(interrupt) or "interrupted by the operator"
+            self.stages.quick_stop(end_reason)
             raise
         finally:
-            if self.realtime:
-                gc.unfreeze()
-            self.stages.close()
-            self.source.close()
-            if self.igtl is not None:
-                self.igtl.close()
-            if self.realtime:
-                self.tracker.close()
-            metrics = self.recorder.close(end_reason)
+            with uninterrupted():                 # a second signal does not cut the run's end short
+                if self.realtime:
+                    gc.unfreeze()
+                self.stages.close()
+                self.source.close()
+                if self.igtl is not None:
+                    self.igtl.close()
+                if self.realtime:
+                    self.tracker.close()
+                metrics = self.recorder.close(end_reason)
         return RunResult(self.out, metrics, end_reason, self.recorder.events)
 
     def _frame(self):

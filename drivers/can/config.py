@@ -1,7 +1,7 @@
 """Configuration of the stage bus and its axes (SI units; counts only where the drive speaks them).
 
 The bus is pure configuration: `interface = "virtual"` for tests and dry runs in one process,
-`"socketcan"` with `channel = "can0"` (or `vcan0`) for hardware, or any other python-can interface.
+`"udp_multicast"` for dry runs across processes on this machine (loopback only), `"socketcan"` with `channel = "can0"` (or `vcan0`) for hardware, or any other python-can interface.
 Nothing in the driver code looks at which one it is.
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ from needle.config import StrictModel
 from needle.drivers.types import AXES
 
 DEFAULT_EDS = Path(__file__).resolve().parent.parent / "mock" / "cia402_drive.eds"
+UDP_MULTICAST_PORT = 43113      # python-can's default udp_multicast port
 
 
 class BusConfig(StrictModel):
@@ -22,16 +23,31 @@ class BusConfig(StrictModel):
     channel: str = Field("needle-can0", description="python-can channel: a virtual bus name, can0, vcan0, ...")
     bitrate: int = Field(1_000_000, gt=0, description="bit/s (ignored by virtual and socketcan)")
     port: Optional[int] = Field(None, ge=1, le=65535,
-                                description="udp_multicast: UDP port (default 43113). On Linux every socket on a "
-                                            "port hears every group joined there: runs side by side need "
-                                            "different ports, not only different groups")
+                                description="udp_multicast: UDP port (default 43113); the master claims it for the "
+                                            "run, so runs side by side need different ports")
 
     def connect_kwargs(self) -> dict:
-        """Keyword arguments for canopen's Network.connect / python-can's Bus."""
+        """Keyword arguments for python-can's Bus."""
         kwargs = {"interface": self.interface, "channel": self.channel, "bitrate": self.bitrate}
         if self.port is not None:
             kwargs["port"] = self.port
         return kwargs
+
+    def open(self, claim: bool = False):
+        """The python-can bus. `udp_multicast` is the project's loopback-only bus in python-can's wire
+        format (drivers/can/loopback_bus.py), never python-can's own, which listens on every interface;
+        `claim`: the run's master holds the port, so a second run on it is refused."""
+        if self.interface == "udp_multicast":
+            from needle.drivers.can.loopback_bus import LoopbackMulticastBus
+            return LoopbackMulticastBus(self.channel, self.port or UDP_MULTICAST_PORT, claim=claim)
+        import can
+        return can.Bus(**self.connect_kwargs())
+
+    def ensure_free(self) -> None:
+        """udp_multicast: refuse now (before a run makes its folder) a port that another run holds."""
+        if self.interface == "udp_multicast":
+            from needle.drivers.can.loopback_bus import claim_port
+            claim_port(self.port or UDP_MULTICAST_PORT).close()
 
 
 class DriveSettings(StrictModel):

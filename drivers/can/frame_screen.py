@@ -4,7 +4,8 @@ decode with a log line (a PDO or EMCY of the wrong length; a heartbeat uses its 
 this says which frame and why, as an Event of the bus (CAN_FRAME_REJECTED:
 a known ID with the wrong length, e.g. a TPDO that cannot be decoded; CAN_FRAME_UNEXPECTED: an ID
 no drive of this bus uses). Both are reported once per (ID, length) with a count, from the control
-thread (`drain`), never from python-can's receive thread."""
+thread (`drain`), never from python-can's receive thread. A bus that drops datagrams before they are
+frames (the loopback udp_multicast bus: malformed datagrams, foreign senders) is reported the same way."""
 from __future__ import annotations
 
 import threading
@@ -23,6 +24,11 @@ class FrameScreen(can.Listener):
         self._pending: dict[tuple[int, int], int] = {}
         self._reported: set[tuple[int, int]] = set()
         self._lock = threading.Lock()
+        self._bus = None
+
+    def watch(self, bus) -> None:
+        """Also report what `bus` dropped before it became a frame (if it keeps such counts)."""
+        self._bus = bus if hasattr(bus, "drain_dropped") else None
 
     def expect(self, node_id: int, axis: str, tpdos: dict[int, int]) -> None:
         """`tpdos`: COB-ID -> mapped length in bytes of each enabled TPDO of this node."""
@@ -53,7 +59,7 @@ class FrameScreen(can.Listener):
         """(code, message, data) for each (ID, length) seen since the last drain and not yet reported."""
         with self._lock:
             pending, self._pending = self._pending, {}
-        out = []
+        out = self._bus.drain_dropped() if self._bus is not None else []
         for (cob_id, dlc), count in sorted(pending.items()):
             if (cob_id, dlc) in self._reported:
                 continue

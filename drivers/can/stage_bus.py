@@ -53,9 +53,12 @@ class StageBus:
         self.network.listeners.append(self.screen)
         bus = self.config.bus
         try:
-            self.network.connect(**bus.connect_kwargs())
+            # the master claims the bus (udp_multicast: its port), so a second run on it is refused here
+            self.network.bus = bus.open(claim=True)
+            self.network.connect()
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DriveError(f"CAN bus {bus.interface}:{bus.channel}: cannot open ({exc})") from None
+        self.screen.watch(self.network.bus)
         self.axes: dict[str, Cia402Axis] = {}
         self._by_node: dict[int, Cia402Axis] = {}
         for axis_config in self.config.axes:
@@ -122,7 +125,12 @@ class StageBus:
                     axis.node.nmt.state = "PRE-OPERATIONAL"
         except (can.CanError, RuntimeError):
             pass
-        self.network.disconnect()
+        try:
+            self.network.disconnect()
+        except Exception as exc:    # noqa: BLE001 - the run's end (metrics, report) must not depend on it
+            # canopen re-raises what ended the receive thread; the drives are parked or latched by now
+            self._log(Event(self.clock.now(), "drivers.can", "BUS_CLOSE_FAILED",
+                            f"closing the CAN bus: {type(exc).__name__}: {exc}", Severity.WARNING))
 
     def _park(self, timeout: float, each_cycle) -> None:
         for axis in self.axes.values():

@@ -46,7 +46,8 @@ class MockRig:
 
     def start(self) -> "MockRig":
         b = self.bus_config
-        self.network.connect(**b.connect_kwargs())
+        self.network.bus = b.open()
+        self.network.connect()
         for drive in self.drives.values():
             drive.attach(self.network)
         self.network.subscribe(SYNC_COB_ID, self._on_sync)

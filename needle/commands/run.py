@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", default=None, metavar="NAME",
                         help="run a scenario suite (a folder or TOML list under scenarios/suites) and "
                              "write a comparison table")
-    add_out(parser, help_text="run folder (default: runs/<scenario>-<time>)")
+    add_out(parser, help_text="run folder (default: runs/<scenario>-<time>-<random suffix>)")
     add_checkpoint(parser)
     add_seed(parser, default=None)
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="cut the run after S seconds")
@@ -71,6 +72,41 @@ def apply_overrides(scenario, args):
     return revalidated(scenario.model_copy(update=updates), source="command-line options")
 
 
+def refuse_busy_bus(scenario) -> None:
+    """A run whose CAN bus (udp_multicast) is on a port another run holds is refused at once."""
+    drives = scenario.drives
+    if drives.transport == "canopen":
+        from needle.drivers.can.config import BusConfig
+        BusConfig(interface=drives.interface, channel=drives.channel, port=drives.port).ensure_free()
+
+
+def result_line(name: str, m: dict, out: Path) -> str:
+    """The run in one line: how it really ended (a stop names its first fault and when it came)."""
+    tgt = m.get("targeting", {})
+    faults = m.get("faults") or []
+    if m.get("target_reached") or not faults:
+        end = f"{m.get('end_reason')} after {m.get('duration_s', 0):.1f} s"
+    else:
+        end = f"stopped by {faults[0]['code']} at {faults[0]['t']:.1f} s (ended at {m.get('duration_s', 0):.1f} s)"
+    return (f"{name}: {end}; along-path error {tgt.get('along_path_mm', float('nan')):+.2f} mm, total "
+            f"{tgt.get('total_mm', float('nan')):.2f} mm, tip in beam {100 * (m.get('tip_in_beam_fraction') or 0):.1f} %, "
+            f"limit violations {m.get('limit_violations')}; run folder {out}")
+
+
+def stop_line(stop, out: Path) -> str:
+    """What a stop signal left behind (the runner has quick-stopped and written what it could)."""
+    from needle.scenarios.recorder import METRICS
+
+    metrics = out / METRICS
+    if not metrics.is_file():
+        return f"{stop} before the run started; nothing recorded in {out}"
+    try:
+        at = json.loads(metrics.read_text()).get("duration_s", 0.0)
+    except (OSError, ValueError):
+        at = float("nan")
+    return f"{stop} at t = {at:.1f} s: quick stop; end record, metrics.json and report in {out}"
+
+
 def main(args: argparse.Namespace) -> int:
     from needle.scenarios.schema import load_scenario
 
@@ -87,20 +123,30 @@ def main(args: argparse.Namespace) -> int:
         line = checked.summary()
         emit_json({"scenario": scenario.name, "ok": True, "summary": line}) if args.json else print(line)
         return 0
-    out = prepare_out(args.out, default=Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    from needle.scenarios.run_folder import new_run_folder
+    from needle.scenarios.stop_signals import StopSignal, stop_on_signals
 
-    result = run_scenario(scenario, out, args.checkpoint, progress=_progress_line(args.json))
+    refuse_busy_bus(scenario)                   # a second run on the same CAN port, before any folder
+    # --out as given; by default a fresh folder named after the scenario, claimed by this run alone
+    out = prepare_out(args.out) if args.out is not None else new_run_folder(Path("runs"), scenario.name)
+
+    try:
+        with stop_on_signals():
+            result = run_scenario(scenario, out, args.checkpoint, progress=_progress_line(args.json))
+    except BaseException as error:
+        if not args.json:
+            sys.stderr.write("\n")           # end the progress line before the error's own line
+        if isinstance(error, StopSignal):
+            sys.stderr.write(f"{scenario.name}: {stop_line(error, out)}\n")
+            return 128 + error.signum
+        raise
     if not args.json:
         sys.stderr.write("\n")
     m = result.metrics
     if args.json:
         emit_json(m)
     else:
-        tgt = m.get("targeting", {})
-        print(f"{scenario.name}: {result.end_reason} after {m.get('duration_s', 0):.1f} s; along-path error "
-              f"{tgt.get('along_path_mm', float('nan')):+.2f} mm, total {tgt.get('total_mm', float('nan')):.2f} mm, "
-              f"tip in beam {100 * (m.get('tip_in_beam_fraction') or 0):.1f} %, "
-              f"limit violations {m.get('limit_violations')}; run folder {out}")
+        print(result_line(scenario.name, m, out))
     if not m.get("target_reached"):
         sys.stderr.write(f"{scenario.name}: {m.get('outcome', 'target not reached')}\n")
         return 1

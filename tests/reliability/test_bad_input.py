@@ -310,6 +310,16 @@ def test_frame_check_names_every_bad_frame(shape, dtype, fill, t):
     assert (problem is None) == good, problem
 
 
+# ------------------------------------------------------------------ the cross-process CAN bus
+@pytest.mark.parametrize("channel", ["10.0.0.7", "ff15::1", "needle-can0", "", "239.74.163"])
+def test_udp_multicast_channel_must_be_an_ipv4_multicast_group(channel):
+    from needle.drivers.can import BusConfig
+    from needle.drivers.can.errors import DriveError
+
+    with pytest.raises(DriveError, match=rf"udp_multicast channel '{re.escape(channel)}': an IPv4 multicast group"):
+        BusConfig(interface="udp_multicast", channel=channel, port=47999).open()
+
+
 # ------------------------------------------------------------------ security
 def test_no_shell_command_is_built_from_input():
     offenders = []

@@ -373,6 +373,11 @@ class E35Rack:
         self.drives = {node: E35Drive(node, counts) for node, counts in zip(nodes, start_counts)}
 
     def start(self) -> "E35Rack":
+        if self.bus.get("interface") == "udp_multicast":
+            # python-can's own udp_multicast listens on every interface and cannot bind to loopback;
+            # the master's bus is loopback-only, so the peer joins it with the same (wire-compatible) bus
+            from needle.drivers.can.config import BusConfig
+            self.network.bus = BusConfig(**self.bus).open()
         self.network.connect(**self.bus)
         for drive in self.drives.values():
             drive.attach(self.network)
