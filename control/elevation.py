@@ -48,6 +48,11 @@ class ElevationConfig(StrictModel):
     min_sigma: float = Field(0.03e-3, gt=0, description="least 1-sigma of one fix, m")
     dither_amplitude: float = Field(0.1e-3, ge=0, description="probe elevation dither while inserting, m")
     dither_period: float = Field(1.0, gt=0, description="s")
+    max_axis_elevation: float = Field(0.2, ge=0, le=1,
+                                      description="echoes locate the tip only while the calibrated insertion axis "
+                                                  "is this close to the imaging plane (|elevation component| of its "
+                                                  "unit direction, 0.2 ~ 12 deg): further out of plane the plane cuts "
+                                                  "the shaft behind the tip, whose echo does not peak at the tip")
     drift_travel: float = Field(8e-3, gt=0, description="insertion over which the drift rate is fitted, m")
     drift_min_travel: float = Field(3e-3, gt=0, description="least insertion spanned by the fixes of a drift fit, m")
     drift_significance: float = Field(2.0, gt=0,
@@ -78,6 +83,13 @@ class DriftFix:
     depth: float        # needle depth of the fix, m
     y: float            # elevation of the tip from the kinematic tip at that depth, m
     variance: float     # m^2
+
+
+def echo_locates_tip(direction: np.ndarray, cfg: ElevationConfig) -> bool:
+    """Whether the echo's elevation profile peaks at the tip for a needle inserted along `direction`
+    (unit, W): near the imaging plane the tip is the end of a line lying in the slice; crossing the
+    plane, the slice meets the shaft wherever it passes behind the tip."""
+    return abs(float(np.asarray(direction, float)[1])) <= cfg.max_axis_elevation
 
 
 def prior_curvature(peak_echo: float, half_slice: float) -> float:

@@ -59,8 +59,8 @@ from needle.geometry import ImageGeometry
 from needle.perception.types import TipObservation
 
 from needle.control.config import ControlConfig
-from needle.control.elevation import (DriftFix, EchoSample, ElevationConfig, drift_rate, fit_elevation,
-                                      follow_curvature, keep_recent, prior_curvature)
+from needle.control.elevation import (DriftFix, EchoSample, ElevationConfig, drift_rate, echo_locates_tip,
+                                      fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.model import AxialLag, ImagingModel, NeedleModel
 from needle.control.plausibility import Rejection, TipRegion, out_of_plane
@@ -135,6 +135,8 @@ class TipEstimator:
         self.cfg = config.estimator
         self.elevation = elevation or ElevationConfig()
         self.needle = NeedleModel.from_config(config.needle)
+        # the echo locates the tip only for a needle near the imaging plane
+        self._echo_elevation = echo_locates_tip(self.needle.direction, self.elevation)
         self.imaging = ImagingModel.from_config(config.probe, geometry)
         self.encoders = EncoderHistory(self.cfg.encoder_history)
         self.on_event = on_event
@@ -416,6 +418,8 @@ class TipEstimator:
         cfg = self.elevation
         peak = max([state.echo_peak] + [e.echo for e in echoes])
         curvature = state.curvature
+        if not self._echo_elevation:
+            return {"fix": None, "echo_peak": peak, "curvature": curvature, "drift_fixes": (), "drift": 0.0}
         if curvature is None and peak > cfg.echo_floor:
             curvature = prior_curvature(peak, self.imaging.slice_thickness / 2.0)
         # the tip's elevation moves with the insertion along the calibrated axis and with the drift

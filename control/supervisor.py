@@ -32,7 +32,7 @@ from needle.events import Event, Fault, Severity
 from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
-from needle.control.elevation import ElevationConfig, dither
+from needle.control.elevation import ElevationConfig, dither, echo_locates_tip
 from needle.control.model import AxialLag, NeedleModel, braking_distance
 from needle.control.reachability import Workspace
 from needle.control.types import StateEstimate, TrackingStatus
@@ -141,9 +141,11 @@ class Supervisor:
         self.config = config
         self.cfg = config.supervisor
         self.elevation = elevation or ElevationConfig()
+        self.needle = NeedleModel.from_config(config.needle)
+        # the probe dithers only where the echo locates the tip (a needle near the imaging plane)
+        self._dither = echo_locates_tip(self.needle.direction, self.elevation)
         self._drift = 0.0          # the estimate's elevation drift per metre of insertion, m/m
         self._search_side = 1.0    # +1: the sweep goes to +y first
-        self.needle = NeedleModel.from_config(config.needle)
         self.target = np.asarray(self.cfg.target, float)
         self.mode = Mode.IDLE
         self.on_event = on_event
@@ -400,7 +402,7 @@ class Supervisor:
             bounds = (0.0, cfg.insertion_speed if advance else 0.0)
             tau = dt * np.arange(1, horizon + 1)
             lead = float(estimate.elevation_drift) * max(0.0, stages.velocity["needle"]) * tau
-            offsets[:, 1] = lead + dither(t + tau, self.elevation)
+            offsets[:, 1] = lead + (dither(t + tau, self.elevation) if self._dither else 0.0)
         elif mode is Mode.RETRACT:
             target_depth, bounds = 0.0, (-cfg.retract_speed, 0.0)
         elif mode is Mode.SEARCH:

@@ -118,3 +118,18 @@ def test_inserting_probe_dithers_and_leads_by_the_drift():
     np.testing.assert_allclose(still, dither(1.0 + tau, elevation))
     np.testing.assert_allclose(leading - still, 0.2 * 0.002 * tau)
     assert np.ptp(still) > 0.0 and np.abs(still).max() <= elevation.dither_amplitude
+
+
+def test_no_echo_elevation_or_dither_for_a_needle_crossing_the_plane():
+    """Out of plane the slice cuts the shaft behind the tip: the echo does not peak at the tip, so
+    neither the fit nor the dither is used."""
+    import math
+    base = ControlConfig()
+    crossing = base.model_copy(update={"needle": base.needle.model_copy(
+        update={"direction": (0.0, math.cos(math.radians(30)), math.sin(math.radians(30)))})})
+    sup = Supervisor(crossing)
+    sup.mode = Mode.INSERT
+    offsets = sup.step(1.0, _stages(needle_velocity=0.002), _estimate(1.0, 0.0)).probe_offsets[:, 1]
+    assert np.all(offsets == 0.0)
+    est = TipEstimator(crossing)
+    assert not est._echo_elevation and TipEstimator(base)._echo_elevation
