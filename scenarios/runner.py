@@ -384,15 +384,20 @@ class ClosedLoopRun:
         return max(now, self._cycle_origin + self.cycle_index * dt) if self.realtime else now
 
     def _wait_for(self, deadline: float) -> float:
-        """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted)."""
+        """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted). The
+        schedule moves with a cycle that starts late, so that the next SYNC still comes a full period
+        after this one: never a run of early SYNCs to catch up, after which a CSP drive that
+        interpolates on its own clock would move faster than the setpoints."""
         now = self.clock.now()
         remaining = deadline - now
         self.recorder.deadline("drive_cycle", remaining, now)
-        if remaining <= 0:
-            return 0.0
-        started = time.perf_counter()
-        time.sleep(remaining)
-        return time.perf_counter() - started
+        slept = 0.0
+        if remaining > 0:
+            started = time.perf_counter()
+            time.sleep(remaining)
+            slept = time.perf_counter() - started
+        self._cycle_origin += max(0.0, self.clock.now() - deadline)
+        return slept
 
     def _track(self, frame):
         if self.realtime:
