@@ -5,7 +5,8 @@ echoes measured at several probe elevations locate it.
 Model: on a log-compressed image the echo contrast (grey levels, perception/echo.py) of a point at
 elevation y seen by a probe at elevation p is close to a parabola, G = a - c (p - y)^2, from its
 peak until it sinks into the tissue's own speckle near the edge of the slice. A least-squares fit
-of G over the probe elevations of the last `window` seconds gives the vertex y. Nothing here reads
+of G over the probe elevations of the last `window` seconds (with a level that may drift linearly
+in time) gives the vertex y. Nothing here reads
 the beam: the curvature c is fitted from the echoes themselves, with a prior that starts from the
 brightest echo seen and the probe's slice thickness (the echo falls to the tissue level at the
 slice edge) and follows every fit that spans enough elevation. The probe elevations come from the
@@ -38,6 +39,9 @@ class ElevationConfig(StrictModel):
                                   description="... and samples weaker than this fraction of the window's strongest")
     echo_noise: float = Field(3.0, gt=0, description="least echo noise assumed for one sample, grey levels")
     curvature_prior_sigma: float = Field(0.3, gt=0, description="relative uncertainty of the curvature prior")
+    level_drift_sigma: float = Field(30.0, gt=0,
+                                     description="prior 1-sigma of the echo level's drift in time, grey levels/s (it "
+                                                 "keeps a one-way sweep, whose elevation follows time, identifiable)")
     curvature_spread: float = Field(0.3e-3, gt=0,
                                     description="a fit whose probe elevations spread (std) this much updates "
                                                 "the curvature prior, m")
@@ -119,29 +123,34 @@ def fit_elevation(samples: Sequence[EchoSample], curvature_prior: float, drift: 
     centre = float(p.mean())
     x = p - centre
     spread = float(x.std())
-    A = np.stack([np.ones_like(x), x, x * x], axis=1)
-    # G = a + b x + e x^2 with the prior e ~ -curvature_prior; weights 1/noise^2 come after a first pass
+    age = np.array([s.t - newest.t for s in samples], float)[keep]
+    # G = a + k age + b x + e x^2 with the prior e ~ -curvature_prior. The echo's level drifts as the
+    # tip goes deeper (attenuation, the shaft's angle to the beam); left out, a drift over a dither
+    # period would read as a slope, i.e. as an elevation offset; a prior keeps it small, since a one-way
+    # sweep moves with time and could not tell the two apart. Weights 1/noise^2 after a first pass.
+    A = np.stack([np.ones_like(x), age, x, x * x], axis=1)
     prior_sigma = cfg.curvature_prior_sigma * curvature_prior
     noise = cfg.echo_noise
     for _ in range(2):
         info = A.T @ A / noise ** 2
         rhs = A.T @ g / noise ** 2
-        info[2, 2] += 1.0 / prior_sigma ** 2
-        rhs[2] += -curvature_prior / prior_sigma ** 2
+        info[1, 1] += 1.0 / cfg.level_drift_sigma ** 2
+        info[3, 3] += 1.0 / prior_sigma ** 2
+        rhs[3] += -curvature_prior / prior_sigma ** 2
         try:
             cov = np.linalg.inv(info)
         except np.linalg.LinAlgError:
             return None
-        a, b, e = cov @ rhs
-        residual = g - A @ np.array([a, b, e])
-        dof = max(1, len(g) - 3)
+        a, k, b, e = cov @ rhs
+        residual = g - A @ np.array([a, k, b, e])
+        dof = max(1, len(g) - 4)
         noise = max(cfg.echo_noise, float(np.sqrt(residual @ residual / dof)))
     if not e < 0.0:
         return None
     offset = -b / (2.0 * e)
     if not (x.min() - cfg.max_extrapolation <= offset <= x.max() + cfg.max_extrapolation):
         return None
-    grad = np.array([0.0, -1.0 / (2.0 * e), b / (2.0 * e * e)])
+    grad = np.array([0.0, 0.0, -1.0 / (2.0 * e), b / (2.0 * e * e)])
     variance = max(float(grad @ cov @ grad), cfg.min_sigma ** 2)
     return ElevationFix(y=centre + float(offset), variance=variance, samples=int(len(g)), spread=spread,
                         curvature=float(-e), peak=float(a - b * b / (4.0 * e)))

@@ -105,3 +105,15 @@ def test_echo_measurement_edges():
     assert tip_echo(image, 20.0, 20.0) == pytest.approx(150.0)
     assert math.isnan(tip_echo(image, math.nan, 20.0))
     assert math.isnan(tip_echo(image, -30.0, 20.0))     # nothing of the window inside the image
+
+
+def test_an_echo_level_drifting_in_time_is_not_read_as_an_elevation_offset():
+    """The echo's level falls 10 grey levels per second (the tip going deeper) while the probe dithers
+    over one period: fitted as a slope it would put the tip ~0.2 mm off; the level term absorbs it."""
+    rng = np.random.default_rng(6)
+    times = np.arange(31) / 30.0
+    dither = 0.1e-3 * np.sin(2 * np.pi * times)
+    window = [EchoSample(t, float(p), 0.0, 200.0 - 10.0 * t - 80e6 * (p - 0.05e-3) ** 2 + rng.normal(0.0, 1.5))
+              for t, p in zip(times, dither)]
+    fix = fit_elevation(window, 80e6, 0.0, CFG)
+    assert fix is not None and abs(fix.y - 0.05e-3) < 0.03e-3
