@@ -1,7 +1,7 @@
 """A training campaign: the runs one comparison needs (recipes x variants x seeds), trained a few at a
 time in the background and picked up where they stopped, then evaluated together.
 
-    python -m needle.perception.training.campaign perception/training/experiments/comparison.toml
+    python -m needle.perception.training.campaign perception/training/campaigns/comparison.toml
     python -m needle.perception.training.campaign FILE --status      # what is done, running, to do
     python -m needle.perception.training.campaign FILE --eval        # needle eval of every finished run
 
@@ -48,6 +48,9 @@ class Campaign(StrictModel):
     parallel: int = Field(2, ge=1, le=16)
     results: str = "results/campaign"
     baselines: list[str] = ["ncc"]           # extra `needle eval --tracker` entries
+    # Table III: the runs are named baseline, v1 .. v7 and evaluated with `needle eval --ablation` (a
+    # folder of links <run name>.pt to their model.pt), which adds the table of changes to the baseline.
+    ablation: bool = False
     run: list[CampaignRun]
     test: list[TestSet] = []
 
@@ -146,8 +149,17 @@ def eval_commands(campaign_file: Path, campaign: Campaign) -> list[list[str]]:
     finished = [s for s in (run_state(campaign_file, campaign, r) for r in campaign.run) if s.finished]
     if not finished:
         raise UserError(f"{campaign_file}: no finished run to evaluate")
-    trackers = [arg for s in finished for arg in ("--tracker", f"{s.run.name}={s.folder / 'model.pt'}")]
-    trackers += [arg for name in campaign.baselines for arg in ("--tracker", name)]
+    if campaign.ablation:
+        links = Path(campaign.results) / "checkpoints"
+        links.mkdir(parents=True, exist_ok=True)
+        for state in finished:
+            link = links / f"{state.run.name}.pt"
+            link.unlink(missing_ok=True)
+            link.symlink_to((state.folder / "model.pt").resolve())
+        trackers = ["--ablation", str(links)]
+    else:
+        trackers = [arg for s in finished for arg in ("--tracker", f"{s.run.name}={s.folder / 'model.pt'}")]
+        trackers += [arg for name in campaign.baselines for arg in ("--tracker", name)]
     commands = []
     for test in campaign.test:
         command = [sys.executable, "-m", "needle.cli", "eval", "--data", test.data, *trackers,

@@ -82,3 +82,30 @@ def test_a_campaign_trains_what_is_missing_once_and_evaluates_the_finished(quick
     assert command[:4] == [sys.executable, "-m", "needle.cli", "eval"]
     assert f"a={state.folder / 'model.pt'}" in command and "ncc" in command
     assert command[command.index("--out") + 1] == str(tmp_path / "results" / "quick")
+
+
+def test_an_ablation_campaign_evaluates_a_folder_of_variant_links(tmp_path):
+    path, _ = _campaign(tmp_path, "data/none", epochs=1, runs=("baseline", "v3"), load=False)
+    path.write_text(path.read_text().replace("parallel = 2\n", "parallel = 2\nablation = true\n"))
+    campaign = campaigns.load_campaign(path)
+    for name in ("baseline", "v3"):
+        folder = tmp_path / "runs" / name
+        folder.mkdir(parents=True)
+        (folder / "history.json").write_text(json.dumps([{"epoch": 1}]))
+        (folder / "model.pt").write_bytes(name.encode())
+    (command,) = campaigns.eval_commands(path, campaign)
+    links = tmp_path / "results" / "checkpoints"
+    assert command[command.index("--ablation") + 1] == str(links) and "--tracker" not in command
+    assert sorted(p.name for p in links.glob("*.pt")) == ["baseline.pt", "v3.pt"]
+    assert (links / "v3.pt").read_bytes() == b"v3"
+
+
+CAMPAIGNS = sorted((campaigns.Path(campaigns.__file__).parent / "campaigns").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", CAMPAIGNS, ids=[p.name for p in CAMPAIGNS])
+def test_the_shipped_campaigns_load_and_name_existing_recipes(path):
+    campaign = campaigns.load_campaign(path)
+    for run in campaign.run:
+        state = campaigns.run_state(path, campaign, run)     # parses the recipe
+        assert state.epochs >= 1
