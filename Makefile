@@ -8,10 +8,8 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test bench baselines ablation test-sets clean-venv
+.PHONY: setup run test bench training-data baselines ablation test-sets clean-venv
 
-DATA ?= data/paper
-VARIANTS ?= baseline v1 v2 v3 v4 v5 v6 v7
 
 setup: $(STAMP)
 
@@ -31,24 +29,30 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/needle bench $(ARGS)
 
-# The v3 (ConvX-Corr) and v4 (no motion) baselines with the shipped model's budget (about 1 h each on
-# 2 CPU cores), copied next to the shipped model where `needle eval` picks them up.
-baselines: $(STAMP)
-	$(BIN)/needle train --data $(DATA) --out runs/train-v3 --config lite --variant v3 --seed 0
-	$(BIN)/needle train --data $(DATA) --out runs/train-v4 --config lite --variant v4 --seed 0
-	cp runs/train-v3/model.pt perception/checkpoints/lite_v3.pt
-	cp runs/train-v4/model.pt perception/checkpoints/lite_v4.pt
+# Training data: the randomised fast renderer only (~8 min on 2 cores, ~36k images), and its test
+# split at full frame rate for the in-domain figures.
+training-data: $(STAMP)
+	$(BIN)/needle synth --preset randomised --out data/randomised --workers 2
+	$(BIN)/needle synth --preset randomised --split test --frame-step 1 --max-frames 300 --out data/randomised_test_300
 
-# Table III: every variant with the one shared budget of perception/training/ablation.toml, then
-# `needle eval --ablation` on the first 10 s of each test video.
+# The cross-domain comparison (perception/training/campaigns/comparison.toml): the shipped recipe with
+# 2 seeds, the plain lite recipe, v3 (ConvX-Corr) with 2 seeds, v4 (no motion) and the per-submap scan,
+# one budget, two at a time (~1.5 h each on the 2-core CPU); stop it any time and run it again to go
+# on. Then every finished run on the three test sets (make test-sets, make training-data) with NCC.
+CAMPAIGN := $(BIN)/python -m needle.perception.training.campaign
+SHIPPED_RUN ?= robust-s0
+baselines: $(STAMP)
+	$(CAMPAIGN) perception/training/campaigns/comparison.toml
+	$(CAMPAIGN) perception/training/campaigns/comparison.toml --eval
+	cp runs/comparison/$(SHIPPED_RUN)/model.pt perception/checkpoints/lite.pt
+	cp runs/comparison/v3-s0/model.pt perception/checkpoints/lite_v3.pt
+	cp runs/comparison/v4-s0/model.pt perception/checkpoints/lite_v4.pt
+
+# Table III: every variant with the one shared budget (perception/training/campaigns/ablation.toml),
+# then needle eval --ablation on the physics-rendered and the in-domain test sets.
 ablation: $(STAMP)
-	mkdir -p runs/ablation-checkpoints
-	for v in $(VARIANTS); do \
-	  $(BIN)/needle train --data $(DATA) --out runs/ablation/$$v --config perception/training/ablation.toml \
-	    --variant $$v --seed 0 --quiet && cp runs/ablation/$$v/model.pt runs/ablation-checkpoints/$$v.pt || exit 1; \
-	done
-	$(BIN)/needle synth --preset paper --split test --frame-step 1 --max-frames 300 --out data/paper_test_300
-	$(BIN)/needle eval --data data/paper_test_300 --ablation runs/ablation-checkpoints --out results/ablation
+	$(CAMPAIGN) perception/training/campaigns/ablation.toml
+	$(CAMPAIGN) perception/training/campaigns/ablation.toml --eval
 
 # The test sets that separate trackers: the hard test set from the fast renderer (~5 min) and from the
 # physically based renderer (evaluation only; ~3 CPU-hours for all 18 insertions, so PHYSICS_SEQUENCES

@@ -1,7 +1,7 @@
 """Failure cases of one tracker, drawn: the frames of an evaluation with the largest tip errors, with
 the ground truth (green) and the prediction (red), for a person to look at.
 
-    python -m needle.perception.evaluation.failures --data data/hard_test_physics50 \
+    python -m needle.perception.evaluation.failures --data data/hard_test_physics \
         --results results/physics --tracker mambaxctrack --out docs/failures_physics.png
 
 Reads `needle eval`'s per-frame prediction files (predictions.py's layout) and the dataset, so it
