@@ -169,7 +169,8 @@ class SupervisorConfig(StrictModel):
     approach_distance: float = Field(2e-3, ge=0,
                                      description="within this along-path distance of the target the needle slows "
                                                  "down in proportion (0: no slow-down), m")
-    approach_speed_min: float = Field(0.25e-3, gt=0, description="slowest approach speed near the target, m/s")
+    approach_speed_min: float = Field(0.5e-3, gt=0, description="slowest approach speed near the target, m/s (at "
+                                                             "least twice settle_speed)")
     overshoot_rule: Literal["forward", "back"] = Field(
         "forward", description="after a slip past the target: forward = hold where the tip is (only ever correct "
                                "forward); back = withdraw the needle until the tip is back on the target")
@@ -180,6 +181,15 @@ class SupervisorConfig(StrictModel):
     hold_time: Optional[float] = Field(None, ge=0,
                                        description="retract automatically after holding at the target; None = wait")
     retracted_depth: float = Field(5e-4, ge=0, description="needle depth counted as retracted, m")
+
+    @model_validator(mode="after")
+    def _approach_above_settling(self) -> "SupervisorConfig":
+        # a needle slowed to near settle_speed counts as settled (TARGET_REACHED) while still short of the
+        # target by up to target_tolerance: the approach keeps it clearly faster until the MPC's own stop
+        if self.approach_speed_min < 2.0 * self.settle_speed:
+            raise ValueError(f"approach_speed_min {self.approach_speed_min} must be at least twice settle_speed "
+                             f"{self.settle_speed}: a slower approach counts as settled short of the target")
+        return self
 
     @model_validator(mode="after")
     def _speed_in_range(self) -> "SupervisorConfig":

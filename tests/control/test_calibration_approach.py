@@ -3,7 +3,7 @@ with the `back` rule a tip past the target is withdrawn at the correction speed.
 import numpy as np
 import pytest
 
-from needle.control.config import ControlConfig
+from needle.control.config import ControlConfig, SupervisorConfig
 from needle.control.controller import ControlLoop
 from needle.control.supervisor import Intent, Mode
 from needle.control.types import StateEstimate, TrackingStatus
@@ -32,11 +32,11 @@ def test_far_from_the_target_the_insertion_speed_stands():
 
 
 def test_near_the_target_the_speed_falls_with_the_distance_left():
-    loop = _loop(approach_distance=2e-3, approach_speed_min=0.25e-3, insertion_speed=2e-3)
+    loop = _loop(approach_distance=2e-3, approach_speed_min=0.5e-3, insertion_speed=2e-3)
     half = loop._approach(_intent(loop), _estimate(loop, 1e-3)).needle_speed_bounds
     assert half == pytest.approx((0.0, 1e-3))
     close = loop._approach(_intent(loop), _estimate(loop, 0.05e-3)).needle_speed_bounds
-    assert close == pytest.approx((0.0, 0.25e-3))            # never below the slowest approach speed
+    assert close == pytest.approx((0.0, 0.5e-3))             # never below the slowest approach speed
 
 
 def test_past_the_target_forward_holds_and_back_withdraws():
@@ -52,3 +52,8 @@ def test_other_modes_are_left_alone():
     loop = _loop()
     intent = _intent(loop, Mode.RETRACT)
     assert loop._approach(intent, _estimate(loop, 0.5e-3)) is intent
+
+
+def test_an_approach_slower_than_twice_the_settling_speed_is_refused():
+    with pytest.raises(ValueError, match="twice settle_speed"):
+        SupervisorConfig(approach_speed_min=0.3e-3, settle_speed=0.2e-3)
