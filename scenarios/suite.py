@@ -133,7 +133,7 @@ ROW_KEYS = ("scenario", "estimator", "end_reason", "along_path_mm", "hold_along_
             "overshoot_mm", "in_beam_pct", "in_beam_outside_search_pct", "search_pct", "estimate_rms_mm",
             "reacquire_s", "drift_losses", "limit_violations", "wall_s")
 # Per-estimator summary over the suite's scenarios: (column, how the runs are combined).
-SUMMARY = (("hold_along_mm", "median |.|"), ("hold_along_max_mm", "max"), ("overshoot_mm", "max"),
+SUMMARY = (("hold_along_mm", "median abs"), ("hold_along_max_mm", "max"), ("overshoot_mm", "max"),
            ("in_beam_pct", "mean"), ("in_beam_outside_search_pct", "mean"), ("search_pct", "mean"),
            ("estimate_rms_mm", "mean"), ("reacquire_s", "max"), ("drift_losses", "sum"))
 
@@ -181,10 +181,12 @@ def _markdown(keys, rows) -> list[str]:
 
 
 def _combine(values, how: str):
+    if values and all(v == "n/a" for v in values):
+        return "n/a"
     values = [v for v in values if isinstance(v, (int, float))]
     if not values:
         return None
-    if how == "median |.|":
+    if how == "median abs":
         return float(statistics.median(abs(v) for v in values))
     if how == "max":
         return float(max(values))

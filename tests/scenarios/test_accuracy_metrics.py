@@ -75,5 +75,7 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
     text = table(rows)
     assert "### a" in text and "### b" in text and "### over the suite" in text
     summary = [line for line in text.splitlines() if line.startswith("| fused | 2 |")]
-    assert summary and "0.20" in summary[0]                          # median |hold along| of 0.1 and 0.3
+    assert summary and "0.20" in summary[0]                          # median abs hold along of 0.1 and 0.3
+    blind = [line for line in text.splitlines() if line.startswith("| open_loop | 2 |")]
+    assert blind and "n/a" in blind[0]                                # re-acquisition: none to time
     assert "| open_loop |" in text and "n/a" in text
