@@ -268,16 +268,13 @@ def test_e35_drives_in_their_own_process_over_udp_multicast(multicast_bus):
         peers.wait(timeout=5)
 
 
-def test_a_csp_drive_on_its_own_clock_catches_up_after_an_early_sync(channel, monkeypatch):
+def test_a_csp_drive_on_its_own_clock_catches_up_after_an_early_sync(channel):
     """Why the master sends each SYNC at its deadline: the e35 interpolates each setpoint over the
     communication period by its own clock, so a SYNC that comes early starts the next segment with
     part of the last still to go, and the axis then moves faster than the setpoints do."""
-    from types import SimpleNamespace
-
     rack = E35Rack([31], interface="virtual", channel=channel).start()
     drive = rack.drives[31]
-    clock = [100.0]
-    monkeypatch.setattr(peer, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    clock = [100.0]                               # the SYNCs' arrival stamps, as the bus gives them
     period, step = 0.02, 100                      # counts per SYNC: 5 mm/s at 2e5 counts/m
     try:
         drive._store(0x60C2, 20, 1)

@@ -6,8 +6,10 @@ shares no code or constants with `drivers/`. It has none of the project's object
 echo 0x2010, no velocity offset 0x60B1), as a drive from another vendor would not.
 
 The mechanics are ideal: in CSP the target sent with one SYNC is the position actual at the next
-(the drive interpolates linearly over the interpolation period 0x60C2, by its own clock); PP moves at the profile velocity; quick stop and fault
-reaction brake at 0x6085. Everything advances at SYNC. Heartbeats come from canopen's own producer
+(the drive interpolates linearly over the interpolation period 0x60C2, by its own clock from the
+SYNC's arrival: a SYNC that comes early starts the next segment before the last is done, and the
+axis then catches up faster than the setpoints move); PP moves at the profile velocity; quick stop
+and fault reaction brake at 0x6085. Everything advances at SYNC. Heartbeats come from canopen's own producer
 on the wall clock, as a real drive's come from its own clock.
 
 Faults for tests: `jam()` (the mechanism stops: following error -> FAULT, EMCY 0x8611),
@@ -73,7 +75,7 @@ class E35Drive:
                 self.velocity = 0.0                         # counts/s
                 self.demand = self.position
             self.csp_goal = None                            # CSP: the target being interpolated to
-            self.last_sync = None                           # monotonic time of the last SYNC
+            self.last_sync = None                           # arrival time of the last SYNC
             self.state = SWITCH_ON_DISABLED
             self.last_cw = 0
             self.pending: dict[int, bytes] = {}             # RPDO data until the next SYNC
@@ -165,7 +167,10 @@ class E35Drive:
             if self.node.nmt.state != "OPERATIONAL":
                 return
             self.syncs += 1
-            now = time.monotonic()
+            # when the SYNC arrived (the bus' receive stamp): a drive latches the SYNC as it comes off
+            # the wire, not when this process gets round to this node (after the other drives of the
+            # rack, and whatever else holds the interpreter)
+            now = timestamp if timestamp else time.time()
             period = self._cycle()
             # the time since the last SYNC, as the drive's own clock measures it (a late or early
             # SYNC moves the axis for the time that really passed, not for the nominal period)
