@@ -21,7 +21,7 @@ from needle.cli import main as cli_main
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from matrix import BASE  # noqa: E402
 
-FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 SCENARIO = BASE.split("[[injections]]")[0].format(name="fuzz", tracker="simulated", duration=2.0,
                                                   transport="direct", extra="")
 
@@ -114,10 +114,19 @@ def _argv(command: str, root: Path, flag: str, value: str) -> list[str]:
     return base + [f"{flag}={value}"]
 
 
-@given(command=st.sampled_from(sorted(FLAGS)), data=st.data(), value=NUMBERS)
+CASES = [(command, flag) for command, flags in sorted(FLAGS.items()) for flag in flags]
+
+
+@example(case=("run", "--duration"), value="nan")
+@example(case=("run", "--duration"), value="-5")
+@example(case=("run", "--seed"), value="-1")
+@example(case=("track", "--init-box"), value="nan,1,2,3")
+@example(case=("track", "--max-frames"), value="0")
+@example(case=("eval", "--max-sequences"), value="-1")
+@given(case=st.sampled_from(CASES), value=NUMBERS)
 @FUZZ
-def test_any_argument_value_is_handled_or_one_line(workspace, capsys, command, data, value):
-    flag = data.draw(st.sampled_from(FLAGS[command]))
+def test_any_argument_value_is_handled_or_one_line(workspace, capsys, case, value):
+    command, flag = case
     root = _copy(workspace)
     try:
         argv = _argv(command, root, flag, value)
@@ -154,12 +163,18 @@ BLOBS = st.one_of(st.binary(max_size=64),
                   st.text(max_size=40).map(str.encode))
 
 
-@given(command=st.sampled_from(sorted(FILES)), data=st.data(), how=st.sampled_from(["replace", "truncate",
-                                                                                   "overwrite", "insert"]),
+FILE_CASES = [(command, name) for command, names in sorted(FILES.items()) for name in names]
+
+
+@example(case=("eval", "data/a/groundtruth.txt"), how="replace", blob=b"\x80", at=0.0)
+@example(case=("replay", "run/scenario.json"), how="truncate", blob=b"", at=0.5)
+@example(case=("replay", "run/log.mcap"), how="overwrite", blob=bytes(64), at=0.5)
+@example(case=("run", "scenario.toml"), how="replace", blob=b"seed = -1\n", at=0.0)
+@given(case=st.sampled_from(FILE_CASES), how=st.sampled_from(["replace", "truncate", "overwrite", "insert"]),
        blob=BLOBS, at=st.floats(0, 1))
 @FUZZ
-def test_any_file_content_is_handled_or_one_line(workspace, capsys, command, data, how, blob, at):
-    name = data.draw(st.sampled_from(FILES[command]))
+def test_any_file_content_is_handled_or_one_line(workspace, capsys, case, how, blob, at):
+    command, name = case
     root = _copy(workspace)
     try:
         path = root / name
