@@ -184,3 +184,57 @@ def test_wrong_length_rpdo_is_not_applied_gets_emcy_and_tpdos_continue(bench):
     assert drive._param(ds.TARGET_POSITION) != 0x1234
     assert len(samples[-1]) == 4 and all(not s.status & s.status.STALE for s in samples[-1].values())
     assert samples[-1]["needle"].position == pytest.approx(before["needle"].position, abs=1e-4)
+
+
+def test_plain_canopen_master_drives_the_mock_drive_process_over_udp_multicast(multicast_bus):
+    """The same plain master against the mock drive as separate hardware (its own process, the
+    cross-process bus): boot-up and heartbeat, SDO, TPDOs at SYNC in OPERATIONAL, canopen's
+    BaseNode402 to OPERATION ENABLED and its op_mode, CSP holding position, and quick stop."""
+    from needle.drivers.mock.process import MockRigProcess
+    from needle.drivers.sim.world import World
+
+    world = World(seed=3)
+    config = AxisConfig(name="needle", node_id=NODE)
+    rig = MockRigProcess(multicast_bus, world.axes, [config])
+    network = canopen.Network()
+    network.bus = multicast_bus.open()          # the project's loopback-only bus, python-can's wire format
+    network.connect()
+    node = BaseNode402(NODE, str(DEFAULT_EDS))
+    node.sdo.RESPONSE_TIMEOUT = 1.0
+    network.add_node(node)
+    heartbeats: list[int] = []
+    node.nmt.add_heartbeat_callback(heartbeats.append)
+    actual: list[tuple[int, int]] = []          # (statusword, position actual) per TPDO1
+    counter = [0]
+
+    def sync(n: int) -> None:
+        for _ in range(n):
+            counter[0] = counter[0] % 240 + 1
+            network.sync.transmit(counter[0])
+            time.sleep(0.02)
+
+    try:
+        rig.start()
+        assert _wait(lambda: heartbeats, timeout=5.0)            # the drive is up and beating
+        assert node.sdo[0x1000].raw & 0xFFFF == 402
+        node.tpdo.read(from_od=False)
+        node.tpdo[1].add_callback(lambda pdo: actual.append((pdo[ds.STATUSWORD].raw, pdo[ds.POSITION_ACTUAL].raw)))
+        node.nmt.state = "OPERATIONAL"
+        sync(5)
+        assert _wait(lambda: actual) and ds.state_from_statusword(actual[-1][0]) == ds.SWITCH_ON_DISABLED
+        position = actual[-1][1]
+        assert position == round(world.axes["needle"].position * config.counts_per_metre)
+        node.sdo[ds.TARGET_POSITION].raw = position             # CSP: hold where it is
+        node.state = "OPERATION ENABLED"                          # 6 -> 7 -> 15 by SDO, canopen's own logic
+        assert node.state == "OPERATION ENABLED"
+        node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+        assert node.op_mode == "CYCLIC SYNCHRONOUS POSITION"
+        sync(10)
+        assert _wait(lambda: ds.state_from_statusword(actual[-1][0]) == ds.OPERATION_ENABLED)
+        assert actual[-1][1] == position
+        node.sdo[ds.CONTROLWORD].raw = ds.CW_QUICK_STOP
+        sync(5)
+        assert _wait(lambda: ds.state_from_statusword(actual[-1][0]) in (ds.QUICK_STOP_ACTIVE, ds.SWITCH_ON_DISABLED))
+    finally:
+        network.disconnect()
+        rig.close()
