@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -24,6 +24,7 @@ from pathlib import Path
 
 from pydantic import Field
 
+from needle.child_process import SPAWN
 from needle.config import StrictModel, read_toml, validate
 from needle.errors import UserError
 from needle.perception.training.config import train_config
@@ -89,8 +90,9 @@ def run_state(campaign_file: Path, campaign: Campaign, run: CampaignRun) -> RunS
 
 
 def train_command(campaign_file: Path, campaign: Campaign, state: RunState) -> list[str]:
+    """`needle train` arguments for a run (resuming where it has a last.pt)."""
     run = state.run
-    command = [sys.executable, "-m", "needle.cli", "train", "--data", campaign.data, "--out", str(state.folder),
+    command = ["train", "--data", campaign.data, "--out", str(state.folder),
                "--config", str(_resolve(campaign_file.parent, run.recipe)), "--seed", str(run.seed), "--quiet"]
     if run.variant:
         command += ["--variant", run.variant]
@@ -101,36 +103,50 @@ def train_command(campaign_file: Path, campaign: Campaign, state: RunState) -> l
     return command
 
 
+def _needle_in_child(argv: list[str], log: str) -> None:
+    """A spawned child: `needle <argv>` with its output appended to `log`."""
+    handle = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(handle, 1)
+    os.dup2(handle, 2)
+    from needle.cli import main as needle
+
+    sys.exit(needle(argv))
+
+
 def train_all(campaign_file: Path, campaign: Campaign, poll_s: float = 10.0) -> int:
     """Train every unfinished run, `parallel` at a time; returns the number that failed."""
     pending = [s for s in (run_state(campaign_file, campaign, r) for r in campaign.run) if not s.finished]
-    running: list[tuple[RunState, subprocess.Popen]] = []
+    running: list[tuple[RunState, object]] = []
     failed = 0
     try:
         while pending or running:
             while pending and len(running) < campaign.parallel:
                 state = pending.pop(0)
                 state.folder.parent.mkdir(parents=True, exist_ok=True)
-                log = (state.folder.parent / f"{state.run.name}.log").open("a")
+                log = state.folder.parent / f"{state.run.name}.log"
                 start = f"resume at epoch {state.epochs_done + 1}" if state.resumable else "start"
                 print(f"train {state.run.name}: {start}", flush=True)
-                running.append((state, subprocess.Popen(train_command(campaign_file, campaign, state),
-                                                        stdout=log, stderr=subprocess.STDOUT)))
+                process = SPAWN.Process(target=_needle_in_child, args=(train_command(campaign_file, campaign, state), str(log)),
+                                        name=f"train {state.run.name}")
+                process.start()
+                running.append((state, process))
             time.sleep(poll_s)
             for item in list(running):
                 state, process = item
-                if process.poll() is not None:
+                if not process.is_alive():
+                    process.join()
                     running.remove(item)
-                    ok = process.returncode == 0
+                    ok = process.exitcode == 0
                     failed += not ok
                     log = state.folder.parent / f"{state.run.name}.log"
-                    outcome = "finished" if ok else f"failed (exit {process.returncode}), see {log}"
+                    outcome = "finished" if ok else f"failed (exit {process.exitcode}), see {log}"
                     print(f"train {state.run.name}: {outcome}", flush=True)
     except KeyboardInterrupt:
-        for _, process in running:
-            process.terminate()
-        for _, process in running:
-            process.wait()
+        for _, process in running:       # they saw the Ctrl-C too; make sure they end
+            process.join(30)
+            if process.is_alive():
+                process.terminate()
+                process.join()
         print("stopped; run the same command again to continue", flush=True)
         return 130
     return failed
@@ -162,7 +178,7 @@ def eval_commands(campaign_file: Path, campaign: Campaign) -> list[list[str]]:
         trackers += [arg for name in campaign.baselines for arg in ("--tracker", name)]
     commands = []
     for test in campaign.test:
-        command = [sys.executable, "-m", "needle.cli", "eval", "--data", test.data, *trackers,
+        command = ["eval", "--data", test.data, *trackers,
                    "--out", str(Path(campaign.results) / test.name)]
         if test.max_sequences:
             command += ["--max-sequences", str(test.max_sequences)]
@@ -188,9 +204,10 @@ def main(argv: list[str] | None = None) -> int:
             commands = eval_commands(args.campaign, campaign) if args.eval else [
                 train_command(args.campaign, campaign, s) for s in
                 (run_state(args.campaign, campaign, r) for r in campaign.run) if not s.finished]
+            from needle.cli import main as needle
             for command in commands:
-                print("needle " + " ".join(command[3:]), flush=True)
-                if not args.dry_run and subprocess.run(command).returncode != 0:
+                print("needle " + " ".join(command), flush=True)
+                if not args.dry_run and needle(command) != 0:
                     return 1
             return 0
         return 1 if train_all(args.campaign, campaign) else 0

@@ -1,6 +1,5 @@
 """Training campaigns: which runs are finished, resumed or started, and the evaluation of the finished."""
 import json
-import sys
 
 import pytest
 
@@ -79,7 +78,7 @@ def test_a_campaign_trains_what_is_missing_once_and_evaluates_the_finished(quick
     assert campaigns.train_all(path, campaign, poll_s=0.2) == 0      # nothing left: nothing started
     assert "train a" not in capsys.readouterr().out
     (command,) = campaigns.eval_commands(path, campaign)
-    assert command[:4] == [sys.executable, "-m", "needle.cli", "eval"]
+    assert command[0] == "eval"
     assert f"a={state.folder / 'model.pt'}" in command and "ncc" in command
     assert command[command.index("--out") + 1] == str(tmp_path / "results" / "quick")
 
