@@ -1,7 +1,7 @@
 # The two commands of the README:  `make run`  (set up, then the default closed-loop scenario)
 #                                  `make test` (set up, then the test suite)
 # Set-up is a local virtual environment in .venv. torch is installed first as the CPU build
-# (torch==2.13.0) so that the project's `torch>=2.4` requirement never pulls a CUDA build.
+# (torch==2.13.0) so that the project's `torch>=2.6` requirement never pulls a CUDA build.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
