@@ -109,12 +109,19 @@ def stop_line(stop, out: Path) -> str:
 
 def main(args: argparse.Namespace) -> int:
     from needle.scenarios.schema import load_scenario
+    from needle.scenarios.stop_signals import StopSignal, stop_on_signals
 
     if args.suite:
         from needle.scenarios.suite import check_suite, run_suite
         if args.check:
             return check_suite(args.suite, json_output=args.json)
-        return run_suite(args.suite, args.out, args.checkpoint, json_output=args.json)
+        try:
+            with stop_on_signals():
+                return run_suite(args.suite, args.out, args.checkpoint, json_output=args.json)
+        except StopSignal as stop:
+            sys.stderr.write(f"\nsuite {args.suite}: {stop}: the run in progress quick-stopped and wrote its metrics; "
+                             "the later runs were not started\n")
+            return 128 + stop.signum
     scenario = apply_overrides(load_scenario(args.scenario), args)
     from needle.scenarios.runner import check_scenario, run_scenario
 
@@ -124,7 +131,6 @@ def main(args: argparse.Namespace) -> int:
         emit_json({"scenario": scenario.name, "ok": True, "summary": line}) if args.json else print(line)
         return 0
     from needle.scenarios.run_folder import new_run_folder
-    from needle.scenarios.stop_signals import StopSignal, stop_on_signals
 
     refuse_busy_bus(scenario)                   # a second run on the same CAN port, before any folder
     # --out as given; by default a fresh folder named after the scenario, claimed by this run alone

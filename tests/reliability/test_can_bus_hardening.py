@@ -18,8 +18,7 @@ from needle.cli import main
 from needle.drivers.can import cia402 as ds
 from needle.drivers.can import StageBus, StageBusConfig, WallClock
 from needle.drivers.can.errors import DriveError
-from needle.drivers.mock.process import MockRigProcess
-from needle.drivers.sim.world import World
+from needle.drivers.sim.axis import StageAxis
 
 STRAYS = [b"", b"\x00", b"not msgpack at all", b"\xc1\xc1\xc1", bytes(range(256)) * 4,
           b"\x81\xa1a\x01",                                  # msgpack, but no CAN frame
@@ -89,34 +88,39 @@ def test_malformed_and_foreign_datagrams_are_dropped_and_counted(multicast_bus):
 
 
 def test_stray_datagrams_neither_kill_the_master_nor_stop_the_drives(multicast_bus):
-    """The master and mock drives in their own process on the wall clock, flooded with garbage and a
-    foreign 'NMT stop all nodes': no fault, the events name what was dropped, close does not raise."""
-    world = World(seed=3)
-    # supervision as lenient as a loaded 2-core machine needs (the e35 peer test does the same): what
-    # is checked is that the strays change nothing, not how fast this machine schedules
-    config = StageBusConfig(bus=multicast_bus, heartbeat_timeout=0.5, max_missed_cycles=25)
-    rig = MockRigProcess(config.bus, world.axes, config.axes)
-    world.axes.update(rig.mirrors)
-    rig.start()
-    bus = StageBus(config, WallClock())
+    """The master and the mock drives on their own connections to the loopback bus, flooded with
+    garbage and a foreign 'NMT stop all nodes' every cycle: no fault, the drives stay enabled, the
+    events name what was dropped, close does not raise. Sim clock (the master waits for each cycle's
+    TPDOs), so a loaded machine cannot turn late frames into faults: what is checked is only what
+    the strays do."""
+    from needle.drivers.can import SimClock
+    from needle.drivers.mock import MockRig
+
+    config = StageBusConfig(bus=multicast_bus, pdo_wait=2.0, sdo_timeout=2.0)
+    rig = MockRig(config.bus, {a.name: StageAxis(a.name) for a in config.axes}, config.axes,
+                  simulated=True, steps_axes=True).start()
+    clock = SimClock()
+    bus = StageBus(config, clock)
     group, port = multicast_bus.channel, multicast_bus.port
     stranger, broken = _stranger(), _member(group, port)
     nmt_stop_all = pack_message(can.Message(arbitration_id=0x000, data=[0x02, 0x00], is_extended_id=False))
+
+    def flood(samples=None) -> None:
+        for payload in STRAYS:
+            broken.sendto(payload, (group, port))
+            stranger.sendto(payload, (group, port))
+        stranger.sendto(nmt_stop_all, (group, port))
+
     try:
         bus.start()
         bus.enable()
-        t_end = time.monotonic() + 1.5
-        while time.monotonic() < t_end:
-            for payload in STRAYS:
-                broken.sendto(payload, (group, port))
-                stranger.sendto(payload, (group, port))
-            stranger.sendto(nmt_stop_all, (group, port))
-            bus.cycle()
-            time.sleep(config.cycle_period)
+        bus.run_until(lambda: False, timeout=100 * config.cycle_period, each_cycle=flood)
         assert not bus.faults(), [f.code for f in bus.faults()]
         assert all(axis.state == ds.OPERATION_ENABLED for axis in bus.axes.values())
+        assert all(drive.node.nmt.state == "OPERATIONAL" for drive in rig.drives.values())
         codes = [e.code for e in bus.events]
         assert "CAN_DATAGRAM_MALFORMED" in codes and "CAN_FOREIGN_SENDER" in codes
+        assert codes.count("CAN_DATAGRAM_MALFORMED") <= 12       # a flood costs a few log lines, not one per cycle
     finally:
         stranger.close()
         broken.close()

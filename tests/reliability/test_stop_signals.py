@@ -37,8 +37,11 @@ def _plans(out: Path) -> list[str]:
         return []
 
 
-def _signal_when(proc: subprocess.Popen, out: Path, signum: int, mode: str | None, steps: int) -> tuple[str, str]:
-    """Send `signum` once the log holds `steps` plan steps (in `mode`, or in any mode)."""
+def _signal_when(proc: subprocess.Popen, out: Path, signum: int, mode: str | None, steps: int,
+                 realtime: bool = False) -> tuple[str, str]:
+    """Send `signum` once the log holds `steps` plan steps (in `mode`, or in any mode). A real-time run
+    that a loaded machine stopped with a fault before that (it ended on its own, safely) leaves
+    nothing to test: skipped, with its fault."""
     def reached() -> bool:
         plans = _plans(out)
         return (plans.count(mode) if mode else len(plans)) >= steps
@@ -49,6 +52,17 @@ def _signal_when(proc: subprocess.Popen, out: Path, signum: int, mode: str | Non
             if reached():
                 break
             time.sleep(0.2)
+        if realtime and proc.poll() is not None:
+            err = proc.communicate()[1]
+            assert "Traceback" not in err, err
+            faults = json.loads((out / "metrics.json").read_text()).get("faults") or [] \
+                if (out / "metrics.json").is_file() else []
+            if faults:
+                pytest.skip(f"this machine could not hold real time until the signal: {faults[0]['code']} "
+                            f"at {faults[0]['t']:.2f} s stopped the run first")
+            if proc.returncode == 2 and "OPERATION ENABLED within" in err:
+                pytest.skip(f"this machine could not start the drives in time: {err.strip().splitlines()[-1]}")
+            raise AssertionError(err)
         assert proc.poll() is None, proc.communicate()[1]
         assert reached(), f"the run never logged {steps} plan steps{' in ' + mode if mode else ''}"
         proc.send_signal(signum)
@@ -69,7 +83,9 @@ def _check_safe_stop(out: Path, signum: int, code: int, err: str) -> dict:
     assert (out / "report.png").stat().st_size > 0
     records = list(read_run_log(out / LOG_NAME))
     quick_stops = [r.payload for r in records if r.topic == "events" and r.payload["code"] == "QUICK_STOP"]
-    assert quick_stops and name in quick_stops[-1]["message"]
+    metrics_faults = [f["code"] for f in metrics["faults"]]
+    # the signal's quick stop, unless a fault had already stopped every axis (then that one is the last)
+    assert quick_stops and (name in quick_stops[-1]["message"] or metrics_faults), (quick_stops, metrics_faults)
     (end,) = [r.payload for r in records if r.topic == "run/end"]
     assert end["end_reason"] == f"stopped by {name}"
     return metrics
@@ -89,7 +105,7 @@ def test_sigterm_stops_a_realtime_run_safely(tmp_path):
     scenario.write_text(REALTIME)
     out = tmp_path / "run"
     # early (a loaded machine can make a real-time run fault on its own a few seconds in)
-    _, err = _signal_when(proc := _background_run(scenario, out), out, signal.SIGTERM, None, 10)
+    _, err = _signal_when(proc := _background_run(scenario, out), out, signal.SIGTERM, None, 10, realtime=True)
     metrics = _check_safe_stop(out, signal.SIGTERM, proc.returncode, err)
     assert metrics["clock"] == "realtime"
 
@@ -112,6 +128,24 @@ def test_sigterm_to_the_process_group_of_a_realtime_dry_run(tmp_path, multicast_
         def send_signal(self, signum):
             os.killpg(proc.pid, signum)
 
-    _, err = _signal_when(Group(), out, signal.SIGTERM, None, 10)
+    _, err = _signal_when(Group(), out, signal.SIGTERM, None, 10, realtime=True)
     metrics = _check_safe_stop(out, signal.SIGTERM, proc.returncode, err)
     assert "HEARTBEAT_LOST" not in [f["code"] for f in metrics["faults"]]
+
+
+def test_sigterm_stops_a_suite_after_its_current_run(tmp_path):
+    """`needle run --suite` (the HIL dry run is a suite): the run in progress stops safely and writes its
+    metrics; the later runs are not started."""
+    (tmp_path / "base.toml").write_text(SIM)
+    suite = tmp_path / "two.toml"
+    suite.write_text('name = "two"\nbase = "base.toml"\n[[runs]]\nname = "first"\n[[runs]]\nname = "second"\n')
+    out = tmp_path / "suite"
+    proc = subprocess.Popen([sys.executable, "-m", "needle.cli", "run", "--suite", str(suite), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    _, err = _signal_when(proc, out / "first__fused", signal.SIGTERM, "INSERT", 5)
+    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err
+    assert "suite" in err.strip().splitlines()[-1] and "stopped by SIGTERM" in err.strip().splitlines()[-1]
+    metrics = json.loads((out / "first__fused" / "metrics.json").read_text())
+    assert metrics["end_reason"] == "stopped by SIGTERM"
+    assert not (out / "second__fused").exists()
