@@ -103,6 +103,9 @@ class MockDrive:
             self.state = ds.SWITCH_ON_DISABLED
             self._store(ds.MODES_DISPLAY, self._param(ds.MODES_OF_OPERATION))
             self._store(ds.STATUSWORD, self._statusword())
+            # the encoder reads from power-on, not from the first SYNC: a master sets its first CSP
+            # target from 0x6064 in PRE-OPERATIONAL
+            self._store(ds.POSITION_ACTUAL, self._position_counts())
             self._note("boot")
 
     def _on_nmt(self, can_id, data, timestamp) -> None:

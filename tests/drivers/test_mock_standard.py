@@ -12,7 +12,7 @@ from canopen.profiles.p402 import BaseNode402
 from needle.drivers.can import cia402 as ds
 from needle.drivers.can.config import DEFAULT_EDS, AxisConfig, BusConfig
 from needle.drivers.mock import MockFault, MockRig
-from needle.drivers.sim.axis import StageAxis
+from needle.drivers.sim.axis import AxisState, StageAxis
 
 NODE = 5
 
@@ -20,9 +20,9 @@ NODE = 5
 class PlainMaster:
     """A mock drive (sim clock: it advances at each SYNC) and a canopen master on one virtual bus."""
 
-    def __init__(self, channel: str, four02: bool = False):
+    def __init__(self, channel: str, four02: bool = False, axis: StageAxis | None = None):
         config = AxisConfig(name="needle", node_id=NODE)
-        self.rig = MockRig(BusConfig(channel=channel), {"needle": StageAxis("needle")}, [config]).start()
+        self.rig = MockRig(BusConfig(channel=channel), {"needle": axis or StageAxis("needle")}, [config]).start()
         self.drive = self.rig.drives["needle"]
         self.network = canopen.Network()
         self.network.connect(interface="virtual", channel=channel)
@@ -78,6 +78,16 @@ def test_sdo_controlword_runs_the_state_machine_in_pre_operational(plain):
     assert m.state() == ds.READY_TO_SWITCH_ON
     m.node.sdo[ds.CONTROLWORD].raw = ds.CW_SWITCH_ON
     assert m.state() == ds.SWITCHED_ON
+
+
+def test_position_actual_reads_the_encoder_before_any_sync(channel):
+    axis = StageAxis("needle")
+    axis.state = AxisState(position=0.02, setpoint=0.02)
+    m = PlainMaster(channel, axis=axis)
+    try:
+        assert m.node.sdo[ds.POSITION_ACTUAL].raw == 20000         # 20 mm at 1e6 counts/m, PRE-OPERATIONAL
+    finally:
+        m.close()
 
 
 def test_base_node_402_drives_the_mock_by_sdo(plain):
