@@ -25,6 +25,18 @@ import numpy as np
 LAG_GRID = np.round(np.arange(0.0, 2.0001, 0.01), 4)
 # Components of W the image measures (P's axes are parallel to W's): lateral x and depth z.
 IN_PLANE = (0, 2)
+# Above this in-plane residual (m, or twice the tracker's own scatter at rest) the tip's motion is not a
+# first-order lag of the stage (the shipped tracker gives ~0.1 mm on a smooth insertion, 1.5 mm
+# stick-slip steps ~0.4 mm).
+LAG_RESIDUAL_LIMIT = 0.25e-3
+# Above this (m, or 4 times the tracker's scatter at rest) the tracked points do not lie on a line at
+# all (a lost or confused tracker): no fit.
+LINE_RESIDUAL_LIMIT = 0.6e-3
+# A fitted heading further from the registration than this many of its stated sigmas, plus what bending
+# turns the tip's path by at the calibration depth (5 deg: 4 /m at 20 mm), is not believed.
+HEADING_SIGMAS = 3.0
+MIN_DIRECTION_SIGMA_DEG = 0.5
+BEND_ALLOWANCE_DEG = 5.0
 
 
 @dataclass(frozen=True)
@@ -95,10 +107,23 @@ def lag_filtered(t: np.ndarray, depth: np.ndarray, tau: float) -> np.ndarray:
 
 
 def _fit_in_plane(s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Least-squares line p = a + b s for the in-plane components: (a, b, residual rms)."""
+    """Line p = a + b s through the in-plane components, robust to the tracker's outliers (a frame
+    locked on something else): least squares, then again without the points beyond 3 robust sigmas.
+    (a, b, residual rms of the points kept)."""
     design = np.stack([np.ones_like(s), s], axis=1)
-    coeffs, *_ = np.linalg.lstsq(design, points, rcond=None)
-    residual = points - design @ coeffs
+    keep = np.ones(len(s), dtype=bool)
+    for _ in range(2):
+        coeffs, *_ = np.linalg.lstsq(design[keep], points[keep], rcond=None)
+        distance = np.linalg.norm(points - design @ coeffs, axis=1)
+        # never trims the tracker's own scatter (or a stick-slip step): only points further off than a
+        # misplaced tip would be
+        sigma = 1.4826 * float(np.median(distance[keep]))
+        keep = distance <= max(3.0 * sigma, LINE_RESIDUAL_LIMIT)
+        if keep.sum() < 3:
+            keep = np.ones(len(s), dtype=bool)
+            break
+    coeffs, *_ = np.linalg.lstsq(design[keep], points[keep], rcond=None)
+    residual = points[keep] - design[keep] @ coeffs
     return coeffs[0], coeffs[1], float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
 
 
@@ -122,6 +147,23 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
         if best is None or rms < best[0] - 1e-12:
             best = (rms, float(tau), a, b, cut)
     rms, tau, _, slope, cut = best
+    notes = []
+    scatter = _rest_scatter(record)
+    line_limit = max(LINE_RESIDUAL_LIMIT, 4.0 * scatter)
+    lag_limit = max(LAG_RESIDUAL_LIMIT, 2.0 * scatter)
+    if rms > line_limit:
+        return _fallback(from_registration(registration, lag_prior),
+                         f"calibration insertion: residual {rms * 1e3:.2f} mm (> {line_limit * 1e3:.2f} mm): the "
+                         "tracked points do not lie on an insertion line (not the tip); the registration and the lag "
+                         "prior are used")
+    if rms > lag_limit:
+        # the tip does not follow the stage through a first-order lag (stick-slip jumps, a tracker that
+        # wanders): the best time constant then fits the steps, not the tissue's compression
+        notes.append(f"calibration insertion: residual {rms * 1e3:.2f} mm (> {lag_limit * 1e3:.2f} mm): the tip's "
+                     f"motion is no first-order lag, the lag is not identified (prior {lag_prior:g} s)")
+        tau = float(lag_prior)
+        cut = np.interp(record.tip_t, record.encoder_t, lag_filtered(record.encoder_t, record.encoder_depth, tau))
+        _, slope, _ = _fit_in_plane(cut, points)
     reg_direction = np.asarray(reg.direction)
     reg_entry = np.asarray(reg.entry_point)
     heading = slope / max(float(np.linalg.norm(slope)), 1e-12)
@@ -134,9 +176,27 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
     # intercept for the unit direction: the tip = entry + direction * cut length; the fitted slope's
     # length (below 1 with axial loss) is left to the estimator's offset, as bending is
     entry = reg_entry.copy()
-    entry[list(IN_PLANE)] = np.mean(points - np.outer(cut, direction[list(IN_PLANE)]), axis=0)
+    entry[list(IN_PLANE)] = np.median(points - np.outer(cut, direction[list(IN_PLANE)]), axis=0)
+    turn = float(np.degrees(np.arccos(np.clip(direction @ reg_direction, -1.0, 1.0))))
+    limit = HEADING_SIGMAS * max(registration.direction_sigma_deg, MIN_DIRECTION_SIGMA_DEG) + BEND_ALLOWANCE_DEG
+    if turn > limit:
+        # the insertion disagrees with the registration by far more than its stated error: the tracked
+        # points are not the tip's (a lost or confused tracker), so they are not believed
+        return _fallback(from_registration(registration, lag_prior),
+                         f"calibration insertion: its heading is {turn:.1f} deg from the registration's (> {limit:.1f} "
+                         f"deg: {HEADING_SIGMAS:g} times its stated error plus {BEND_ALLOWANCE_DEG:g} deg of bending): the "
+                         "registration and the lag prior are used")
     return NeedleCalibration(tuple(float(v) for v in entry), tuple(float(v) for v in direction), tau, "insertion",
-                             samples=int(len(record.tip_t)), residual_rms=rms)
+                             samples=int(len(record.tip_t)), residual_rms=rms, notes=tuple(notes))
+
+
+def _rest_scatter(record: CalibrationInsertion) -> float:
+    """The tracker's own scatter, m: the in-plane spread (robust sigma) of the tracked tip over the last
+    quarter of the frames, late in the dwell, where the tip has all but settled. The residual limits
+    scale with it (a noisier tracker leaves a larger residual on a smooth insertion)."""
+    tail = record.tip_world[-max(len(record.tip_t) // 4, 5):][:, IN_PLANE]
+    spread = np.linalg.norm(tail - np.median(tail, axis=0), axis=1)
+    return 1.4826 * float(np.median(spread))
 
 
 def _fallback(reg: NeedleCalibration, note: str) -> NeedleCalibration:

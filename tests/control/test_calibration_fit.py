@@ -63,3 +63,36 @@ def test_too_few_tracked_frames_leave_the_registration_and_say_so():
     assert fitted.method == "registration" and fitted.lag_time == 0.25
     assert "5 tracked frames" in fitted.notes[0]
     assert fitted.direction == from_registration(reg, 0.25).direction
+
+
+def test_stick_slip_steps_leave_the_lag_unidentified_but_keep_the_heading():
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    record = _insertion(true_d, [-0.06, 0.0, 0.03], tau=0.4, stroke=5e-3, dwell=1.0)
+    # the tip held by friction until the tissue gives, then jumping 2 mm at once to the lagged path
+    cut = (record.tip_world - [-0.06, 0.0, 0.03]) @ true_d
+    stepped, stuck = [], cut[0]
+    for value in cut:
+        stuck = value if value - stuck >= 2e-3 else stuck
+        stepped.append(stuck)
+    steps = CalibrationInsertion(record.encoder_t, record.encoder_depth, record.tip_t,
+                                 np.array([-0.06, 0.0, 0.03]) + np.outer(stepped, true_d))
+    fitted = fit_insertion(steps, Registration((-0.06, 0.0, 0.03), tuple(_tilted(true_d, 1.0, [-0.5, 0.0, 0.866]))),
+                           lag_prior=0.3)
+    assert fitted.method == "insertion" and fitted.lag_time == 0.3
+    assert "no first-order lag" in fitted.notes[0]
+    assert math.degrees(math.acos(np.clip(np.dot(fitted.direction, true_d), -1, 1))) < 1.0
+
+
+def test_points_that_are_not_the_tip_are_not_believed():
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    record = _insertion(true_d, [-0.06, 0.0, 0.03], tau=0.4)
+    # a tracker that wanders off while the needle moves and finds the resting tip again at the end
+    wandering = record.tip_world.copy()
+    moving = slice(0, len(wandering) // 2)
+    wandering[moving] += np.random.default_rng(1).normal(scale=3e-3, size=wandering[moving].shape)
+    reg = Registration((-0.06, 0.0, 0.03), tuple(true_d))
+    fitted = fit_insertion(CalibrationInsertion(record.encoder_t, record.encoder_depth, record.tip_t, wandering), reg,
+                           lag_prior=0.3)
+    # refused: by the line's residual or, once the trimming dropped the wild points, by its heading
+    assert fitted.method == "registration" and fitted.lag_time == 0.3 and fitted.direction == pytest.approx(true_d)
+    assert "registration and the lag prior are used" in fitted.notes[0]
