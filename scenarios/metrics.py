@@ -49,10 +49,11 @@ def targeting(tip: np.ndarray, target: np.ndarray, direction: np.ndarray) -> dic
 NOT_APPLICABLE = "n/a"     # re-acquisition of an estimator that never tracks (open loop)
 
 
-def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True) -> list[dict]:
+def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes=None) -> list[dict]:
     """One entry per stretch where the tip is invisible (ground truth), with its cause: `occluded` (an
     occluder shadows the tip when the stretch starts) or `out_of_beam` (the tip left the beam's
-    visibility edge or the image: drift). How long until the estimator noticed (status no longer
+    visibility edge or the image: drift), or `search_sweep` (it started while the probe swept on
+    purpose, `modes` given). How long until the estimator noticed (status no longer
     'tracking'), and how long until it tracked again, timed from the visibility change: the end of the
     occluder for an occlusion (whether or not the tip is still in the beam then), the tip's return into
     the beam otherwise (`time_to_reacquire_after_in_beam_s` times every loss from the latter).
@@ -71,7 +72,9 @@ def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True) -> li
             first = next((t[i] for i in range(len(t)) if t[i] >= moment - 1e-9 and status[i] == "tracking"), None)
             return None if first is None else float(first - moment)
 
-        events.append({"t_start": t_start, "cause": "occluded" if occluder is not None else "out_of_beam",
+        cause = ("occluded" if occluder is not None
+                 else "search_sweep" if modes is not None and modes[start] in SEARCH_MODES else "out_of_beam")
+        events.append({"t_start": t_start, "cause": cause,
                        "duration_s": float((in_beam_again if in_beam_again is not None else t[-1]) - t_start),
                        "visible_again_t": visible_again, "in_beam_again_t": in_beam_again,
                        "detection_delay_s": None if detected is None or not tracks else float(detected - t_start),
@@ -212,7 +215,7 @@ def run_metrics(recorder, end_reason: str) -> dict:
     frame_compute = [a + b for a, b in zip(recorder.timings["tracker"], recorder.timings["plan"])]
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
     tracks = scenario.compare.estimator != "open_loop"
-    losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks)
+    losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks, modes=modes)
     window = active & finite
     reached = end_reason in REACHED
     return {

@@ -79,3 +79,11 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
     blind = [line for line in text.splitlines() if line.startswith("| open_loop | 2 |")]
     assert blind and "n/a" in blind[0]                                # re-acquisition: none to time
     assert "| open_loop |" in text and "n/a" in text
+
+
+def test_a_loss_that_starts_during_a_search_sweep_is_not_drift():
+    t = _timeline()
+    absent = (t >= 6.0) & (t < 6.5)
+    modes = ["SEARCH" if 5.0 <= x < 7.0 else "INSERT" for x in t]
+    [loss] = tracking_losses(t, absent, np.full(len(t), "tracking"), modes=modes)
+    assert loss["cause"] == "search_sweep"
