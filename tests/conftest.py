@@ -17,11 +17,12 @@ _multicast_ports = iter(range(20))
 
 @pytest.fixture(scope="session")
 def multicast_available() -> bool:
-    """Whether python-can's udp_multicast interface works here (msgpack installed, a multicast route)."""
-    import can
+    """Whether the project's udp_multicast bus (loopback multicast in python-can's wire format,
+    drivers/can/loopback_bus.py) opens here: msgpack installed, multicast on the loopback interface."""
+    from needle.drivers.can import BusConfig
 
     try:
-        bus = can.Bus(interface="udp_multicast", channel="239.74.163.9", port=43999)
+        bus = BusConfig(interface="udp_multicast", channel="239.74.163.9", port=43999).open()
     except Exception:
         return False
     bus.shutdown()
@@ -37,6 +38,6 @@ def multicast_bus(multicast_available):
     from needle.drivers.can import BusConfig
 
     if not multicast_available:
-        pytest.skip("python-can udp_multicast unavailable here")
+        pytest.skip("udp_multicast (loopback multicast) unavailable here")
     return BusConfig(interface="udp_multicast", channel="239.74.163.9",
                      port=44000 + (os.getpid() % 500) * 20 + next(_multicast_ports) % 20)
