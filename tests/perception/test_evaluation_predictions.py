@@ -114,3 +114,16 @@ def test_prediction_files_rescore_to_metrics_json(quick_dataset, tmp_path):
         status = (folder / f"{name}_001_status.value").read_text().splitlines()
         assert status[0] == "init" and len(status) == frames
     assert not list(out.rglob("*.tmp")), "temporary files must be renamed into place"
+
+
+def test_atomic_writes_give_the_usual_file_mode(tmp_path):
+    import os
+
+    from needle.perception.evaluation.predictions import write_text_atomic
+
+    mask = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "tables.txt", "x")
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "tables.txt").stat().st_mode & 0o777 == 0o644   # not mkstemp's 0600
