@@ -144,7 +144,7 @@ def test_sigterm_stops_a_suite_after_its_current_run(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     _, err = _signal_when(proc, out / "first__fused", signal.SIGTERM, "INSERT", 5)
-    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err
+    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err, err
     assert "suite" in err.strip().splitlines()[-1] and "stopped by SIGTERM" in err.strip().splitlines()[-1]
     metrics = json.loads((out / "first__fused" / "metrics.json").read_text())
     assert metrics["end_reason"] == "stopped by SIGTERM"
