@@ -22,6 +22,7 @@ import numpy as np
 
 from needle.errors import UserError
 from needle.perception.datasets.got10k import Sequence, load_dataset
+from needle.perception.evaluation.metrics import centre_error_px, tip_error_mm
 from needle.perception.evaluation.predictions import REPETITION, sequence_folder, write_bytes_atomic
 
 GREEN, RED, WHITE = (60, 220, 60), (40, 40, 255), (255, 255, 255)   # BGR
@@ -42,10 +43,11 @@ def _read_lines(path: Path) -> list[str]:
 
 
 def tip_errors_mm(sequence: Sequence, boxes: np.ndarray) -> np.ndarray:
-    """Box-centre distance to the ground-truth centre per frame, mm (px where the sequence has no spacing)."""
-    scale = np.asarray(sequence.mm_per_px or (1.0, 1.0))
-    centres = boxes[:, :2] + boxes[:, 2:] / 2.0
-    return np.linalg.norm((centres - sequence.centres) * scale, axis=1)
+    """Box-centre distance to the ground-truth centre per frame, mm (px where the sequence has no
+    spacing), as the evaluation scores it (inf for a non-finite box)."""
+    if sequence.mm_per_px is None:
+        return centre_error_px(boxes, sequence.boxes)
+    return tip_error_mm(boxes, sequence.boxes, sequence.mm_per_px)
 
 
 def load_run(results: Path, tracker: str, sequence: Sequence):
