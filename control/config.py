@@ -133,6 +133,12 @@ class MPCConfig(StrictModel):
 
 class TrajectoryConfig(StrictModel):
     cycle: float = Field(0.004, gt=0, description="drive cycle (cyclic synchronous position), s")
+    velocity_allowance: float = Field(
+        0.15, ge=0, lt=1,
+        description="fraction of each axis's velocity limit the setpoints leave free for the drive: a "
+                    "CSP drive that gets a SYNC early starts the next segment before the last is done and "
+                    "catches up faster than the setpoints move (15 % covers a SYNC 5 ms early at 30 Hz); "
+                    "the safety layer checks the full limit")
 
 
 class SupervisorConfig(StrictModel):

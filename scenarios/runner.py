@@ -47,7 +47,7 @@ from needle.scenarios.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
 from needle.scenarios.target_tracking import TissueTarget
 from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
-from needle.scenarios.stop_signals import uninterrupted
+from needle.scenarios.stop_signals import deferred, raise_if_stopped, uninterrupted
 from needle.scenarios.trackers import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
@@ -229,50 +229,52 @@ class ClosedLoopRun:
             # real time: cycle deadlines count from here, not from the start-up (drives, tracker warm-up)
             self._cycle_origin = self.clock.now() - (self.cycle_index - 1) * dt   # first one due in one cycle
             self._world_synced = self.clock.now()
-            while True:
-                t = self.clock.now()
-                if not started and t >= scenario.insertion.start_delay:
-                    self._request(Trigger.START, t)
-                    started = True
-                for k in range(cycles):
-                    due = self._sync_due(dt) + dt      # when the drives are to reach these setpoints
-                    commands = self.loop.cycle(due)
-                    self.recorder.journal("cycle", due, {"commands": commands}, sent=self.stages.sends_commands)
-                    self._drive_cycle(commands, dt)
-                    self.injections.each_cycle(self)
-                    if k == self._acquire_slot:
-                        frame, observation, truth = self._frame()
-                    if k == self._plan_slot:
-                        step = self._plan(frame, observation, truth)
-                t = self.clock.now()
-                stall = self.injections.stall_due(t)
-                if stall > 0:
-                    self._stall(stall, dt)
-                elif self.realtime and self._plan_compute > STEP_OVERRUN_PERIODS * scenario.frame_period:
-                    self._overrun(t, self._plan_compute)
-                t = self.clock.now()
-                if self.injections.operator_stop_due(t):
-                    self._on_event(Fault(t, "scenarios.operator", "OPERATOR_STOP", "operator stop requested",
-                                         reaction="quick stop of every axis"))
-                if step.mode is Mode.QUICK_STOP or step.mode is Mode.FAULT:
-                    if stopped_at is None:
-                        stopped_at = t
-                        self.stages.quick_stop(f"supervisor in {step.mode.value}")
-                    if t - stopped_at >= SETTLE_AFTER_STOP:
-                        cause = next((e for e in self.recorder.events if isinstance(e, Fault)), None)
-                        end_reason = f"stopped ({step.mode.value})" + (f": {cause.code}" if cause is not None else "")
+            with deferred():             # a stop signal is acted on between drive cycles
+                while True:
+                    t = self.clock.now()
+                    if not started and t >= scenario.insertion.start_delay:
+                        self._request(Trigger.START, t)
+                        started = True
+                    for k in range(cycles):
+                        raise_if_stopped()
+                        due = self._sync_due(dt) + dt      # when the drives are to reach these setpoints
+                        commands = self.loop.cycle(due)
+                        self.recorder.journal("cycle", due, {"commands": commands}, sent=self.stages.sends_commands)
+                        self._drive_cycle(commands, dt)
+                        self.injections.each_cycle(self)
+                        if k == self._acquire_slot:
+                            frame, observation, truth = self._frame()
+                        if k == self._plan_slot:
+                            step = self._plan(frame, observation, truth)
+                    t = self.clock.now()
+                    stall = self.injections.stall_due(t)
+                    if stall > 0:
+                        self._stall(stall, dt)
+                    elif self.realtime and self._plan_compute > STEP_OVERRUN_PERIODS * scenario.frame_period:
+                        self._overrun(t, self._plan_compute)
+                    t = self.clock.now()
+                    if self.injections.operator_stop_due(t):
+                        self._on_event(Fault(t, "scenarios.operator", "OPERATOR_STOP", "operator stop requested",
+                                             reaction="quick stop of every axis"))
+                    if step.mode is Mode.QUICK_STOP or step.mode is Mode.FAULT:
+                        if stopped_at is None:
+                            stopped_at = t
+                            self.stages.quick_stop(f"supervisor in {step.mode.value}")
+                        if t - stopped_at >= SETTLE_AFTER_STOP:
+                            cause = next((e for e in self.recorder.events if isinstance(e, Fault)), None)
+                            end_reason = f"stopped ({step.mode.value})" + (f": {cause.code}" if cause is not None else "")
+                            break
+                    if step.mode is Mode.TARGET_REACHED and reached_at is None:
+                        reached_at = t
+                    if reached_at is not None and not scenario.insertion.retract and t - reached_at >= scenario.insertion.hold:
+                        end_reason = "target reached"
                         break
-                if step.mode is Mode.TARGET_REACHED and reached_at is None:
-                    reached_at = t
-                if reached_at is not None and not scenario.insertion.retract and t - reached_at >= scenario.insertion.hold:
-                    end_reason = "target reached"
-                    break
-                if scenario.insertion.retract and started and step.mode is Mode.IDLE and reached_at is not None:
-                    end_reason = "retracted"
-                    break
-                if t >= scenario.clock.duration:
-                    end_reason = "duration"
-                    break
+                    if scenario.insertion.retract and started and step.mode is Mode.IDLE and reached_at is not None:
+                        end_reason = "retracted"
+                        break
+                    if t >= scenario.clock.duration:
+                        end_reason = "duration"
+                        break
         except KeyboardInterrupt as interrupt:      # Ctrl-C, or SIGTERM / SIGHUP (scenarios/stop_signals.py)
             end_reason = str(interrupt) or "interrupted by the operator"
             self.stages.quick_stop(end_reason)

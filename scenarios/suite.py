@@ -251,6 +251,7 @@ def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output:
     from needle.commands.common import emit_json, prepare_out
     from needle.commands.run import refuse_busy_bus
     from needle.scenarios.runner import run_scenario
+    from needle.scenarios.stop_signals import raise_if_stopped
 
     suite, scenarios = checked(name)
     for _, scenario in scenarios:
@@ -258,6 +259,7 @@ def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output:
     out = prepare_out(out) if out is not None else new_run_folder(Path("runs"), f"suite-{suite.name}")
     rows = []
     for index, (run_name, scenario) in enumerate(scenarios, start=1):
+        raise_if_stopped()      # a signal that came while the last run was writing its end
         if not json_output:
             sys.stderr.write(f"[{index}/{len(scenarios)}] {run_name}\n")
         started = time.monotonic()

@@ -149,3 +149,42 @@ def test_sigterm_stops_a_suite_after_its_current_run(tmp_path):
     metrics = json.loads((out / "first__fused" / "metrics.json").read_text())
     assert metrics["end_reason"] == "stopped by SIGTERM"
     assert not (out / "second__fused").exists()
+
+
+def test_a_signal_in_the_control_loop_waits_for_the_next_drive_cycle():
+    """Inside `deferred` the handler only marks the stop: the loop raises it at its next safe point,
+    never in the middle of a log record or a CAN exchange."""
+    from needle.scenarios.stop_signals import StopSignal, deferred, raise_if_stopped, stop_on_signals
+
+    with stop_on_signals():
+        with deferred():
+            os.kill(os.getpid(), signal.SIGTERM)
+            half_done = "the cycle's work goes on"          # not interrupted here
+            with pytest.raises(StopSignal) as stop:
+                raise_if_stopped()
+        assert half_done and str(stop.value) == "stopped by SIGTERM" and stop.value.signum == signal.SIGTERM
+        raise_if_stopped()                                   # raised once only
+
+
+def test_a_signal_while_a_suite_run_writes_its_end_stops_the_suite(tmp_path, monkeypatch):
+    """The first signal, landing while a run is closing (its end record, metrics, report), is not lost:
+    the suite starts no further run. (It once was: the suite ran on and exited 1.)"""
+    import needle.scenarios.runner as runner
+    from needle.scenarios.stop_signals import StopSignal, stop_on_signals, uninterrupted
+    from needle.scenarios.suite import run_suite
+
+    (tmp_path / "base.toml").write_text(SIM)
+    suite = tmp_path / "two.toml"
+    suite.write_text('name = "two"\nbase = "base.toml"\n[[runs]]\nname = "first"\n[[runs]]\nname = "second"\n')
+    started = []
+
+    def closing_run(scenario, out, checkpoint=None, **_):
+        started.append(scenario.name)
+        with uninterrupted():                   # the run's end is being written when the signal comes
+            os.kill(os.getpid(), signal.SIGTERM)
+        return runner.RunResult(out, {"end_reason": "duration"}, "duration", [])
+
+    monkeypatch.setattr(runner, "run_scenario", closing_run)
+    with stop_on_signals(), pytest.raises(StopSignal):
+        run_suite(str(suite), tmp_path / "out", None)
+    assert started == ["first__fused"]
