@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="let the learned trackers coast on their recent motion while confidence is low "
                              "(bounded, then 'lost'); off by default so the figures are the model's own. "
                              "metrics.json and the tables record the setting")
+    parser.add_argument("--no-redetect", dest="redetect", action="store_false",
+                        help="turn the learned trackers' wide re-detection off (on by default, as in the loop); "
+                             "metrics.json and the tables record the setting")
     parser.add_argument("--max-sequences", type=bounded_int(1), default=None, metavar="N", help="evaluate the first N only")
     add_checkpoint(parser)
     add_out(parser, required=True)
@@ -33,13 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def tracker_choices(specs: list[str] | None, checkpoint: Path | None, ablation: Path | None,
-                    coast: bool = False) -> dict:
+                    coast: bool = False, redetect: bool = True) -> dict:
     """name -> TrackerChoice for the --tracker / --ablation arguments."""
     from needle.perception.evaluation.predictions import check_tracker_label
     from needle.perception.evaluation.trackers import model_choice, ncc_choice
     from needle.perception.tracker import TrackerConfig
 
-    config = TrackerConfig(coast=coast)
+    config = TrackerConfig(coast=coast, redetect=redetect)
     choices = {}
     if ablation is not None:
         files = sorted(Path(ablation).glob("*.pt"))
@@ -84,7 +87,8 @@ def main(args: argparse.Namespace) -> int:
     if args.max_sequences:
         sequences = sequences[: args.max_sequences]
     audit_frames(sequences)           # every frame file complete, before hours of tracking
-    choices = tracker_choices(args.tracker, args.checkpoint, args.ablation, coast=args.coast)
+    choices = tracker_choices(args.tracker, args.checkpoint, args.ablation, coast=args.coast,
+                              redetect=args.redetect)
     for choice in choices.values():
         check_frames(choice, sequences)
     out = prepare_out(args.out)
@@ -104,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
     settings = {name: c.settings for name, c in choices.items()}
     predictions = write_predictions(out, results)
     payload = to_json(results, {"data": str(args.data), "split": split or "all", "sequences": len(sequences),
-                                "coast": args.coast, "grouping": grouping.to_json(),
+                                "coast": args.coast, "redetect": args.redetect, "grouping": grouping.to_json(),
                                 "predictions": str(predictions.relative_to(out))}, settings)
     write_json(out / "metrics.json", payload)
     plot_curves(results, out)

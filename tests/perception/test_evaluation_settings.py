@@ -54,6 +54,19 @@ def test_coasting_is_off_by_default_and_recorded(tmp_path, capsys, tiny_checkpoi
 
 
 @pytest.mark.filterwarnings("ignore:.*no confidence calibration")
+def test_redetection_is_on_by_default_and_no_redetect_turns_it_off(tmp_path, capsys, tiny_checkpoint):
+    write_dataset(tmp_path / "data", frames=20)
+    out, metrics = run_eval(tmp_path, capsys, "--tracker", f"tiny={tiny_checkpoint}")
+    assert metrics["info"]["redetect"] is True and metrics["trackers"]["tiny"]["settings"]["redetect"] is True
+    assert "tiny: coasting off (--coast turns it on), re-detection on" in (out / "tables.txt").read_text()
+
+    out, metrics = run_eval(tmp_path, capsys, "--tracker", f"tiny={tiny_checkpoint}", "--no-redetect", name="off")
+    assert metrics["info"]["redetect"] is False and metrics["trackers"]["tiny"]["settings"]["redetect"] is False
+    assert "redetected" not in statuses(out, "tiny")
+    assert "re-detection off" in (out / "tables.txt").read_text()
+
+
+@pytest.mark.filterwarnings("ignore:.*no confidence calibration")
 def test_ablation_records_the_coasting_setting(tmp_path, capsys, tiny_checkpoint):
     write_dataset(tmp_path / "data", frames=5)
     folder = tmp_path / "ablation"
