@@ -84,6 +84,32 @@ def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes
     return events
 
 
+ELEVATION_SETTLE_S = 1.0   # after a re-acquisition, when the elevation estimate is judged
+
+
+def elevation_after_reacquisition(t, truth, estimate, losses, settle: float = ELEVATION_SETTLE_S) -> list:
+    """Per loss, the estimate's elevation error (estimate - truth, W y, mm) `settle` seconds after it
+    tracked again (the re-acquisition timed from the visibility change): None where it never tracked
+    again or the run ended before, "n/a" for an estimator that never tracks."""
+    t = np.asarray(t, float)
+    errors = []
+    for loss in losses:
+        delay = loss["time_to_reacquire_s"]
+        if delay == NOT_APPLICABLE:
+            errors.append(NOT_APPLICABLE)
+            continue
+        if delay is None or loss["visible_again_t"] is None:
+            errors.append(None)
+            continue
+        moment = loss["visible_again_t"] + delay + settle
+        i = int(np.searchsorted(t, moment - 1e-9))
+        if i >= len(t) or not np.isfinite(estimate[i][1]):
+            errors.append(None)
+            continue
+        errors.append(MM * float(estimate[i][1] - truth[i][1]))
+    return errors
+
+
 def hold_targeting(t, truth, modes, target_at, direction) -> dict:
     """Targeting error over the final hold (from the last entry into TARGET_REACHED to the end),
     against the target where the tissue has it at each frame: mean and max."""
@@ -216,6 +242,10 @@ def run_metrics(recorder, end_reason: str) -> dict:
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
     tracks = scenario.compare.estimator != "open_loop"
     losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks, modes=modes)
+    for loss, error in zip(losses, elevation_after_reacquisition(t, truth, estimate, losses)):
+        loss["elevation_error_after_reacquire_mm"] = error
+    settled = [abs(loss["elevation_error_after_reacquire_mm"]) for loss in losses
+               if isinstance(loss["elevation_error_after_reacquire_mm"], float)]
     window = active & finite
     reached = end_reason in REACHED
     return {
@@ -249,6 +279,9 @@ def run_metrics(recorder, end_reason: str) -> dict:
             "invisible_max": MM * float(error[window & absent].max()) if (window & absent).any() else None,
         },
         "tracking_losses": losses,
+        # |estimate - truth| in elevation 1 s after each re-acquisition, the worst over the losses
+        "elevation_error_after_reacquire_mm": (NOT_APPLICABLE if not tracks
+                                               else max(settled) if settled else None),
         "mode_timeline": timeline,
         "limit_violations": violations,
         "axes": per_axis,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from needle.drivers.sim.world import World, WorldConfig, visibility_edge, visibility_weight
-from needle.scenarios.metrics import hold_targeting, overshoot, tracking_losses
+from needle.scenarios.metrics import elevation_after_reacquisition, hold_targeting, overshoot, tracking_losses
 from needle.scenarios.suite import table
 
 
@@ -69,7 +69,9 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
         return {"scenario": scenario, "estimator": estimator, "end_reason": "target reached", "along_path_mm": hold,
                 "hold_along_mm": hold, "hold_along_max_mm": abs(hold) + 0.1, "overshoot_mm": 0.0, "in_beam_pct": 99.0,
                 "in_beam_outside_search_pct": 100.0, "search_pct": 2.0, "estimate_rms_mm": 0.2,
-                "reacquire_s": "n/a" if estimator == "open_loop" else 0.3, "drift_losses": 0, "limit_violations": 0,
+                "reacquire_s": "n/a" if estimator == "open_loop" else 0.3,
+                "elevation_1s_mm": "n/a" if estimator == "open_loop" else abs(hold) / 2, "drift_losses": 0,
+                "limit_violations": 0,
                 "wall_s": 1.0}
     rows = [row("a", "fused", 0.1), row("a", "open_loop", -0.5), row("b", "fused", -0.3), row("b", "open_loop", 0.7)]
     text = table(rows)
@@ -78,6 +80,9 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
     assert summary and "0.20" in summary[0]                          # median abs hold along of 0.1 and 0.3
     blind = [line for line in text.splitlines() if line.startswith("| open_loop | 2 |")]
     assert blind and "n/a" in blind[0]                                # re-acquisition: none to time
+    header = next(line for line in text.splitlines() if line.startswith("| estimator | runs |"))
+    column = header.split(" | ").index("elevation_1s_mm (max)")
+    assert summary[0].split(" | ")[column] == "0.15"                  # the worst elevation 1 s after, fused
     assert "| open_loop |" in text and "n/a" in text
 
 
@@ -87,3 +92,20 @@ def test_a_loss_that_starts_during_a_search_sweep_is_not_drift():
     modes = ["SEARCH" if 5.0 <= x < 7.0 else "INSERT" for x in t]
     [loss] = tracking_losses(t, absent, np.full(len(t), "tracking"), modes=modes)
     assert loss["cause"] == "search_sweep"
+
+
+def test_elevation_error_is_judged_one_second_after_the_reacquisition():
+    t = _timeline()
+    absent = (t >= 2.0) & (t < 5.0)          # occluded 2-4 s; tracked again at 4.3 s
+    status = np.where((t >= 2.2) & (t < 4.3), "lost", "tracking")
+    truth = np.zeros((len(t), 3))
+    truth[:, 1] = 0.5e-3
+    estimate = truth.copy()
+    estimate[:, 1] += np.where(t < 5.3 - 1e-9, 0.8e-3, 0.1e-3)  # the estimate settles 1 s after re-acquisition
+    losses = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),))
+    assert elevation_after_reacquisition(t, truth, estimate, losses) == [pytest.approx(0.1)]
+    assert elevation_after_reacquisition(t, truth, estimate, losses, settle=0.5) == [pytest.approx(0.8)]
+    never = tracking_losses(t, absent, np.where(t >= 2.2, "lost", "tracking"), occlusions=((2.0, 4.0),))
+    assert elevation_after_reacquisition(t, truth, estimate, never) == [None]
+    blind = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),), tracks=False)
+    assert elevation_after_reacquisition(t, truth, estimate, blind) == ["n/a"]
