@@ -261,3 +261,8 @@ class ControlConfig(StrictModel):
         if self.limits.insertion_depth_limit > needle.position_max:
             raise ValueError("limits.insertion_depth_limit must be within limits.needle.position_max")
         return self
+
+    def planned_max_velocity(self, axis: str) -> float:
+        """The velocity the MPC and the setpoints plan with on `axis`: its limit less the drives' catch-up
+        allowance (trajectory.velocity_allowance). The safety layer checks the full limit."""
+        return self.limits.axis(axis).max_velocity * (1.0 - self.trajectory.velocity_allowance)

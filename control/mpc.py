@@ -95,7 +95,7 @@ class NeedleProbeMPC:
         self.pmin = np.array([lim.position_min for lim in limits])
         self.pmax = np.array([lim.position_max for lim in limits])
         self.pmax[NEEDLE] = min(self.pmax[NEEDLE], config.limits.insertion_depth_limit)
-        self.vmax = np.array([lim.max_velocity for lim in limits])
+        self.vmax = np.array([config.planned_max_velocity(a) for a in AXES])   # less the drives' allowance
         self.amax = np.array([lim.max_acceleration for lim in limits])
         self.jmax = np.array([lim.max_jerk for lim in limits])
         self.horizon = self.cfg.horizon

@@ -39,7 +39,7 @@ class TrajectoryGenerator:
         self.position_max[0] = min(self.position_max[0], config.limits.insertion_depth_limit)
         # the setpoints keep clear of the velocity limit by the drives' catch-up allowance; the safety
         # layer and the metrics check the stages' own velocities against the full limit
-        self.max_velocity = np.array([lim.max_velocity for lim in limits]) * (1.0 - config.trajectory.velocity_allowance)
+        self.max_velocity = np.array([config.planned_max_velocity(a) for a in AXES])
         # the needle never exceeds the scenario's insertion speed range (the safety layer checks it too)
         self.max_velocity[0] = min(self.max_velocity[0], config.supervisor.insertion_speed_range[1])
         self.max_acceleration = np.array([lim.max_acceleration for lim in limits])

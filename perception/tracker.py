@@ -59,6 +59,7 @@ REDETECT_MIN_MATCH = 0.5
 REDETECT_MIN_TIP_CUE = 0.6
 # The needle's distal direction (for the tip-end cue) is re-measured every this many trusted frames.
 DIRECTION_REFRESH_FRAMES = 15
+NOMINAL_FPS = 30.0      # the scanner's frame rate the re-detection reach is written for
 
 
 class TrackerConfig(StrictModel):
@@ -94,6 +95,13 @@ class TrackerConfig(StrictModel):
     # A candidate replaces the current estimate only if its score (mean of calibrated confidence,
     # template correlation and the tip-end cue, each in [0, 1]) beats the current one's by this much.
     redetect_margin: float = Field(0.05, ge=0, le=1)
+    # A search over the whole frame (no needle axis set) keeps to where the tip can have gone since it
+    # was last seen with confidence: within `redetect_reach_boxes` tip-box sides of that place, plus
+    # `redetect_reach_boxes_per_s` sides per second since (at the scanner's nominal 30 frames/s). A tip
+    # moves with the stages, a few mm/s; a bright line end across the frame is not where it went.
+    # None: the whole frame.
+    redetect_reach_boxes: Optional[float] = Field(None, gt=0)
+    redetect_reach_boxes_per_s: float = Field(2.0, ge=0)
     # One dummy forward at the first init, so that JIT compilation / kernel-cache loading (numba,
     # CUDA) happens before the first real frame rather than as a ~1 s latency spike in the loop.
     warm_up: bool = True
@@ -192,6 +200,8 @@ class Tracker:
         self._matcher = None              # full-frame template matcher for re-detection
         self._direction = None            # distal direction of the needle at init (unit vector) or None
         self._scale = 1.0                 # tip box side / the reference box the image cues are written for
+        self._trusted_centre = None       # where the tip was last seen with confidence (the init box first)
+        self._since_trusted = 0           # frames since then
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, config: TrackerConfig | None = None) -> "Tracker":
@@ -250,6 +260,7 @@ class Tracker:
         self._reset_sequence_state()
         self._corner = (x, y)
         self._scale = math.sqrt(w * h) / redetect.REFERENCE_BOX_PX
+        self._trusted_centre = centre
         if cfg.coast or cfg.redetect:
             self._mask = redetect.valid_image_mask(image)
         if cfg.redetect:
@@ -308,6 +319,7 @@ class Tracker:
             self._low_run, self._coast_velocity = 0, None
         else:
             self._low_run += 1
+            self._since_trusted += 1
             found = self._redetect(image, box, confidence) if self._redetect_due() else None
             if found is not None:
                 box, raw, confidence = found
@@ -324,6 +336,7 @@ class Tracker:
         # peak can drive the model along its own extrapolation (the walk up the shaft).
         if trusted:
             self._corner = (box[0], box[1])
+            self._trusted_centre, self._since_trusted = (box[0] + box[2] / 2, box[1] + box[3] / 2), 0
             self._trusted_frames += 1
             if self._matcher is not None and self._trusted_frames % DIRECTION_REFRESH_FRAMES == 0:
                 self._refresh_direction(image, box)
@@ -332,6 +345,14 @@ class Tracker:
         return TipObservation(t_acquired=t_acquired, box=box, confidence=float(confidence),
                               latency=time.perf_counter() - start, frame_index=index,
                               raw_confidence=float(raw), status=status)
+
+    def _reach(self) -> float | None:
+        """How far (px) from where it was last trusted a whole-frame search may place the tip; None: anywhere."""
+        cfg = self.config
+        if cfg.redetect_reach_boxes is None or self._axis is not None or self._trusted_centre is None:
+            return None
+        side = self._scale * redetect.REFERENCE_BOX_PX      # the init box's side
+        return side * (cfg.redetect_reach_boxes + cfg.redetect_reach_boxes_per_s * self._since_trusted / NOMINAL_FPS)
 
     def _coast(self, shape) -> tuple[tuple[float, float, float, float], str]:
         """Bounded coasting: the box that was reported last (trusted or coasted) moved by the frozen
@@ -398,6 +419,7 @@ class Tracker:
         def score(box, confidence) -> float:
             return (confidence + sum(cues(box))) / 3.0
 
+        reach = self._reach()
         best, best_score = None, score(current_box, current_confidence)
         baseline = best_score
         seen: list[tuple[float, float]] = []
@@ -405,6 +427,8 @@ class Tracker:
             if direction is not None:
                 point = redetect.distal_end(smoothed, point, direction, self._scale, self._mask)
             if any(math.dist(point, p) < separation / 2 for p in seen):
+                continue
+            if reach is not None and math.dist(point, self._trusted_centre) > reach:
                 continue
             seen.append(point)
             if len(seen) > cfg.redetect_candidates:

@@ -29,20 +29,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-redetect", dest="redetect", action="store_false",
                         help="turn the learned trackers' wide re-detection off (on by default, as in the loop); "
                              "metrics.json and the tables record the setting")
+    parser.add_argument("--tracker-config", type=Path, default=None, metavar="FILE",
+                        help="TOML of tracker settings (perception/tracker.py TrackerConfig fields, e.g. "
+                             "redetect_reach_boxes = 2.0) for the learned trackers; --coast / --no-redetect "
+                             "apply on top. Every setting is recorded in metrics.json")
     parser.add_argument("--max-sequences", type=bounded_int(1), default=None, metavar="N", help="evaluate the first N only")
     add_checkpoint(parser)
     add_out(parser, required=True)
     add_json(parser)
 
 
-def tracker_choices(specs: list[str] | None, checkpoint: Path | None, ablation: Path | None,
-                    coast: bool = False, redetect: bool = True) -> dict:
-    """name -> TrackerChoice for the --tracker / --ablation arguments."""
-    from needle.perception.evaluation.predictions import check_tracker_label
-    from needle.perception.evaluation.trackers import model_choice, ncc_choice
+def tracker_config(path: Path | None, coast: bool = False, redetect: bool = True):
+    """The learned trackers' settings: the --tracker-config file (if any), then --coast / --no-redetect."""
+    from needle.config import read_toml, validate
     from needle.perception.tracker import TrackerConfig
 
-    config = TrackerConfig(coast=coast, redetect=redetect)
+    data = read_toml(path) if path is not None else {}
+    data = data | {"coast": coast or data.get("coast", False), "redetect": redetect and data.get("redetect", True)}
+    return validate(TrackerConfig, data, source=str(path or "--coast / --no-redetect"))
+
+
+def tracker_choices(specs: list[str] | None, checkpoint: Path | None, ablation: Path | None,
+                    config=None) -> dict:
+    """name -> TrackerChoice for the --tracker / --ablation arguments (learned trackers under `config`)."""
+    from needle.perception.evaluation.predictions import check_tracker_label
+    from needle.perception.evaluation.trackers import model_choice, ncc_choice
+
     choices = {}
     if ablation is not None:
         files = sorted(Path(ablation).glob("*.pt"))
@@ -83,12 +95,12 @@ def main(args: argparse.Namespace) -> int:
     split = args.split
     if split is None and (Path(args.data) / "test.txt").is_file():
         split = "test"
+    config = tracker_config(args.tracker_config, args.coast, args.redetect)   # a bad file fails first
     sequences = load_dataset(args.data, split)
     if args.max_sequences:
         sequences = sequences[: args.max_sequences]
     audit_frames(sequences)           # every frame file complete, before hours of tracking
-    choices = tracker_choices(args.tracker, args.checkpoint, args.ablation, coast=args.coast,
-                              redetect=args.redetect)
+    choices = tracker_choices(args.tracker, args.checkpoint, args.ablation, config)
     for choice in choices.values():
         check_frames(choice, sequences)
     out = prepare_out(args.out)
@@ -108,7 +120,8 @@ def main(args: argparse.Namespace) -> int:
     settings = {name: c.settings for name, c in choices.items()}
     predictions = write_predictions(out, results)
     payload = to_json(results, {"data": str(args.data), "split": split or "all", "sequences": len(sequences),
-                                "coast": args.coast, "redetect": args.redetect, "grouping": grouping.to_json(),
+                                "coast": config.coast, "redetect": config.redetect,
+                                "tracker_config": config.model_dump(mode="json"), "grouping": grouping.to_json(),
                                 "predictions": str(predictions.relative_to(out))}, settings)
     write_json(out / "metrics.json", payload)
     plot_curves(results, out)

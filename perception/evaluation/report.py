@@ -221,6 +221,9 @@ def settings_line(settings: dict[str, dict]) -> str:
             continue
         coast = "coasting ON (--coast)" if s.get("coast") else "coasting off (--coast turns it on)"
         redetect = "re-detection on" if s.get("redetect") else "re-detection off"
+        if s.get("redetect") and s.get("redetect_reach_boxes") is not None:
+            redetect += (f" (whole-frame search within {s['redetect_reach_boxes']:g} box sides of the last trusted "
+                         f"tip + {s['redetect_reach_boxes_per_s']:g} per second)")
         calibration = s.get("calibration", "identity")
         confidence = ("raw confidence (checkpoint has no calibration)" if calibration == "identity"
                       else f"{calibration}-calibrated confidence")

@@ -42,7 +42,8 @@ def model_choice(name: str, checkpoint: Path | None, config=None) -> TrackerChoi
     calibration = stored_calibration(meta, path, warn=True)   # said once here, not once per sequence
     settings = {"kind": "mambaxctrack", "checkpoint": str(path), "model": model.config.name,
                 "coast": config.coast, "lost_after_frames": config.lost_after_frames,
-                "redetect": config.redetect, "low_confidence": config.low_confidence,
+                "redetect": config.redetect, "redetect_reach_boxes": config.redetect_reach_boxes,
+                "redetect_reach_boxes_per_s": config.redetect_reach_boxes_per_s, "low_confidence": config.low_confidence,
                 "calibration": calibration.method, "correct_within_mm": calibration.correct_within_mm,
                 "motion_prompt": uses_motion(model.config), "reports_status": True}
 

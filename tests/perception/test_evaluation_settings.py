@@ -105,3 +105,20 @@ def test_sparse_export_is_refused_for_a_motion_model(tmp_path, capsys, tiny_chec
     assert not (tmp_path / "out").exists()             # refused before anything is written
     assert main(["eval", "--data", str(tmp_path / "data"), "--tracker", "ncc", "--out", str(tmp_path / "ncc"),
                  "--json"]) == 0                       # NCC has no motion prompt: fine
+
+
+@pytest.mark.filterwarnings("ignore:.*no confidence calibration")
+def test_a_tracker_config_file_sets_the_learned_trackers_and_is_recorded(tmp_path, capsys, tiny_checkpoint):
+    write_dataset(tmp_path / "data", frames=8)
+    settings = tmp_path / "reach.toml"
+    settings.write_text("redetect_reach_boxes = 2.0\nredetect_reach_boxes_per_s = 1.5\n")
+    out, metrics = run_eval(tmp_path, capsys, "--tracker", f"tiny={tiny_checkpoint}", "--tracker-config", str(settings))
+    assert metrics["info"]["tracker_config"]["redetect_reach_boxes"] == 2.0
+    assert metrics["trackers"]["tiny"]["settings"]["redetect_reach_boxes_per_s"] == 1.5
+    assert "within 2 box sides of the last trusted tip + 1.5 per second" in (out / "tables.txt").read_text()
+
+    settings.write_text("redetect_reach_boxes = -1\n")
+    assert main(["eval", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "bad"), "--tracker-config",
+                 str(settings)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "redetect_reach_boxes" in err and len(err.splitlines()) == 1 and not (tmp_path / "bad").exists()

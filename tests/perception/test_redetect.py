@@ -129,3 +129,51 @@ def test_axis_guided_redetection_returns_to_the_tip(horizontal_insertion):
     errors, statuses = _run_from_the_shaft(horizontal_insertion, TrackerConfig(), axis=axis)
     back = next(i for i, e in enumerate(errors, start=1) if e <= 1.0)
     assert back <= RETURN_WITHIN_FRAMES, (errors, statuses)
+
+
+
+
+FAR_TIP = (200.0, 130.0)
+
+
+def _search_for_a_far_tip(checkpoint, config, frames=12):
+    """The tip seen at (60, 40) at init; from then on its line is gone from there and a like line ends
+    ~165 px away. The model is replaced by an oracle (confident within 4 px of that far end, not
+    elsewhere), so what is tested is where the wide search looks. Distances of the reported tips from
+    the far end, and the statuses."""
+    from needle.perception.tracker import Tracker
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tracker = Tracker.from_checkpoint(checkpoint, config)
+
+    def oracle(image, centre):
+        near = math.dist(centre, FAR_TIP) <= 4.0
+        x, y = (FAR_TIP if near else centre)
+        return (x - 10.0, y - 10.0, 20.0, 20.0), (0.9 if near else 0.1)
+
+    tracker.init(speckle_with_line(seed=0, start=(0.0, 40.0), tip=(60.0, 40.0)), (50.0, 30.0, 20.0, 20.0))
+    tracker.locate = oracle
+    distances, statuses = [], []
+    for k in range(frames):
+        observation = tracker.track(speckle_with_line(seed=k + 1, start=(110.0, 130.0), tip=FAR_TIP))
+        distances.append(math.dist(observation.tip, FAR_TIP))
+        statuses.append(observation.status)
+    return distances, statuses
+
+
+def test_a_whole_frame_search_keeps_within_reach_of_the_last_trusted_tip(tiny_checkpoint):
+    """Without a reach the search takes a confident place anywhere in the frame; with one it keeps to
+    where the tip can have moved since it was last trusted (the init box here), and the reach grows with
+    the time since."""
+    from needle.perception.tracker import TrackerConfig
+
+    unbounded, statuses = _search_for_a_far_tip(tiny_checkpoint, TrackerConfig())
+    assert statuses[4] == "redetected" and unbounded[4] < 1.0, (unbounded, statuses)   # the 5th low frame
+    still = TrackerConfig(redetect_reach_boxes=2.0, redetect_reach_boxes_per_s=0.0)     # 40 px, never more
+    bounded, statuses = _search_for_a_far_tip(tiny_checkpoint, still)
+    assert "redetected" not in statuses and min(bounded) > 100.0, (bounded, statuses)
+    # 2 sides + 30 sides/s: 165 px is within reach from the 7th frame since, so the search at the 10th finds it
+    growing = TrackerConfig(redetect_reach_boxes=2.0, redetect_reach_boxes_per_s=30.0)
+    grown, statuses = _search_for_a_far_tip(tiny_checkpoint, growing)
+    assert statuses.index("redetected") == 9 and grown[9] < 1.0, (grown, statuses)
