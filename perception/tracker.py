@@ -99,7 +99,8 @@ class TrackerConfig(StrictModel):
     # was last seen with confidence: within `redetect_reach_boxes` tip-box sides of that place, plus
     # `redetect_reach_boxes_per_s` sides per second since (at the scanner's nominal 30 frames/s). A tip
     # moves with the stages, a few mm/s; a bright line end across the frame is not where it went.
-    # None: the whole frame.
+    # None (the default, and the closed loop's): the whole frame. `needle eval --tracker-config
+    # perception/evaluation/settings/redetect-reach.toml` sets the reach chosen on validation data.
     redetect_reach_boxes: Optional[float] = Field(None, gt=0)
     redetect_reach_boxes_per_s: float = Field(2.0, ge=0)
     # One dummy forward at the first init, so that JIT compilation / kernel-cache loading (numba,

@@ -168,7 +168,7 @@ def test_a_whole_frame_search_keeps_within_reach_of_the_last_trusted_tip(tiny_ch
     the time since."""
     from needle.perception.tracker import TrackerConfig
 
-    unbounded, statuses = _search_for_a_far_tip(tiny_checkpoint, TrackerConfig())
+    unbounded, statuses = _search_for_a_far_tip(tiny_checkpoint, TrackerConfig(redetect_reach_boxes=None))
     assert statuses[4] == "redetected" and unbounded[4] < 1.0, (unbounded, statuses)   # the 5th low frame
     still = TrackerConfig(redetect_reach_boxes=2.0, redetect_reach_boxes_per_s=0.0)     # 40 px, never more
     bounded, statuses = _search_for_a_far_tip(tiny_checkpoint, still)
