@@ -49,6 +49,9 @@ class Campaign(StrictModel):
     parallel: int = Field(2, ge=1, le=16)
     results: str = "results/campaign"
     baselines: list[str] = ["ncc"]           # extra `needle eval --tracker` entries
+    # `needle eval --tracker-config` for the learned trackers (relative to the campaign file); the
+    # settings must be chosen on data the campaign does not test on
+    tracker_config: str | None = None
     # Table III: the runs are named baseline, v1 .. v7 and evaluated with `needle eval --ablation` (a
     # folder of links <run name>.pt to their model.pt), which adds the table of changes to the baseline.
     ablation: bool = False
@@ -180,6 +183,8 @@ def eval_commands(campaign_file: Path, campaign: Campaign) -> list[list[str]]:
     for test in campaign.test:
         command = ["eval", "--data", test.data, *trackers,
                    "--out", str(Path(campaign.results) / test.name)]
+        if campaign.tracker_config:
+            command += ["--tracker-config", str(_resolve(campaign_file.parent, campaign.tracker_config))]
         if test.max_sequences:
             command += ["--max-sequences", str(test.max_sequences)]
         commands.append(command)

@@ -99,6 +99,18 @@ def test_an_ablation_campaign_evaluates_a_folder_of_variant_links(tmp_path):
     assert (links / "v3.pt").read_bytes() == b"v3"
 
 
+def test_a_campaign_passes_its_tracker_settings_to_every_evaluation(tmp_path):
+    path, _ = _campaign(tmp_path, "data/none", epochs=1, runs=("a",), load=False)
+    (tmp_path / "settings.toml").write_text("redetect_reach_boxes = 2.0\n")
+    path.write_text(path.read_text().replace("parallel = 2\n", 'parallel = 2\ntracker_config = "settings.toml"\n'))
+    campaign = campaigns.load_campaign(path)
+    folder = tmp_path / "runs" / "a"
+    folder.mkdir(parents=True)
+    (folder / "history.json").write_text(json.dumps([{"epoch": 1}]))
+    (command,) = campaigns.eval_commands(path, campaign)
+    assert command[command.index("--tracker-config") + 1] == str(tmp_path / "settings.toml")
+
+
 CAMPAIGNS = sorted((campaigns.Path(campaigns.__file__).parent / "campaigns").glob("*.toml"))
 
 
@@ -108,3 +120,5 @@ def test_the_shipped_campaigns_load_and_name_existing_recipes(path):
     for run in campaign.run:
         state = campaigns.run_state(path, campaign, run)     # parses the recipe
         assert state.epochs >= 1
+    if campaign.tracker_config:
+        assert campaigns._resolve(path.parent, campaign.tracker_config).is_file()
