@@ -97,3 +97,20 @@ def test_random_references_keep_every_limit(references):
         gen.set_target({a: (ref[2 * i], ref[2 * i + 1]) for i, a in enumerate(AXES)})
         history += run(gen, 8, t0=len(history) * gen.cycle)
     assert_within_limits(history, braked=fallback_times(events))
+
+
+def test_a_long_move_cruises_at_the_planned_velocity_below_the_limit():
+    """The setpoints leave `trajectory.velocity_allowance` of the limit to the drive (a CSP drive that
+    gets a SYNC early catches up faster than the setpoints move); the MPC plans with the same figure."""
+    from needle.control.mpc import NeedleProbeMPC
+
+    gen = TrajectoryGenerator(CFG)
+    gen.reset({a: 0.0 for a in AXES})
+    gen.set_target({"needle": (0.0, 0.0), "probe_x": (-0.06, 0.0), "probe_y": (0.0, 0.0), "probe_z": (0.0, 0.0)})
+    peak = max(abs(c["probe_x"].velocity) for c in run(gen, 2000))
+    planned = CFG.planned_max_velocity("probe_x")
+    assert planned == limits("probe_x").max_velocity * (1 - CFG.trajectory.velocity_allowance) < limits("probe_x").max_velocity
+    assert 0.95 * planned <= peak <= planned * (1 + 1e-9), (peak, planned)
+    none = ControlConfig.model_validate({"trajectory": {"velocity_allowance": 0.0}})
+    assert none.planned_max_velocity("probe_x") == limits("probe_x").max_velocity
+    assert NeedleProbeMPC(CFG).vmax[AXES.index("probe_x")] == planned
