@@ -242,8 +242,8 @@ def run_metrics(recorder, end_reason: str) -> dict:
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
     tracks = scenario.compare.estimator != "open_loop"
     losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks, modes=modes)
-    for loss, error in zip(losses, elevation_after_reacquisition(t, truth, estimate, losses)):
-        loss["elevation_error_after_reacquire_mm"] = error
+    for loss, settled_error in zip(losses, elevation_after_reacquisition(t, truth, estimate, losses)):
+        loss["elevation_error_after_reacquire_mm"] = settled_error
     settled = [abs(loss["elevation_error_after_reacquire_mm"]) for loss in losses
                if isinstance(loss["elevation_error_after_reacquire_mm"], float)]
     window = active & finite
