@@ -18,7 +18,8 @@ at its depth limit short of the target). Every mode change is an Event.
 
 Elevation: while inserting, the probe leads the tip by the elevation drift the estimator has seen
 (per metre of insertion) and dithers a little in elevation, so the tip's echo samples both flanks of
-the beam profile (control/elevation.py); a search starts its sweep on the side the drift points to.
+the beam profile (control/elevation.py), except within the approach distance of the target; a search
+starts its sweep on the side the drift points to.
 """
 from __future__ import annotations
 
@@ -398,11 +399,15 @@ class Supervisor:
             target_depth, bounds = cfg.approach_depth, (-cfg.approach_speed, cfg.approach_speed)
         elif mode is Mode.INSERT and estimate is not None:
             advance = not self._needle_must_stop(t, estimate, stages)
-            target_depth = s + self.remaining(estimate)
+            remaining = self.remaining(estimate)
+            target_depth = s + remaining
             bounds = (0.0, cfg.insertion_speed if advance else 0.0)
             tau = dt * np.arange(1, horizon + 1)
             lead = float(estimate.elevation_drift) * max(0.0, stages.velocity["needle"]) * tau
-            offsets[:, 1] = lead + (dither(t + tau, self.elevation) if self._dither else 0.0)
+            # no dither within the approach distance: moving the slice changes the speckle the
+            # target is tracked in, and the stop is decided there
+            dithers = self._dither and remaining > cfg.approach_distance
+            offsets[:, 1] = lead + (dither(t + tau, self.elevation) if dithers else 0.0)
         elif mode is Mode.RETRACT:
             target_depth, bounds = 0.0, (-cfg.retract_speed, 0.0)
         elif mode is Mode.SEARCH:

@@ -137,7 +137,8 @@ class ClosedLoopRun:
         self.loop = ControlLoop(self.control_config, self.geometry, on_event=self._on_event,
                                 estimator=scenario.compare.estimator)
         self.loop.set_homed(True)
-        self.target = (TissueTarget(self.imaging, self.control_config.supervisor.target)
+        self.target = (TissueTarget(self.imaging, self.control_config.supervisor.target,
+                                    self.control_config.needle.direction)
                        if scenario.insertion.target_tracking and scenario.control_defaults else None)
         # the OpenIGTLink port is taken before the drives are: a port in use leaves nothing half open
         self.igtl = None if scenario.igtl is None else RunStream(scenario.igtl, self.control_config.needle.direction)

@@ -120,6 +120,22 @@ def test_inserting_probe_dithers_and_leads_by_the_drift():
     assert np.ptp(still) > 0.0 and np.abs(still).max() <= elevation.dither_amplitude
 
 
+def test_no_dither_within_the_approach_distance_of_the_target():
+    """Moving the slice changes the speckle the target is tracked in, and the stop is decided there."""
+    config = ControlConfig()
+    estimate = _estimate(1.0, 0.0)
+    sup = Supervisor(config)
+    along = sup.needle.along_path_distance(estimate.tip_position, sup.target)
+    for remaining, dithers in ((3.0 * config.supervisor.approach_distance, True),
+                               (0.5 * config.supervisor.approach_distance, False)):
+        tip = estimate.tip_position + (along - remaining) * np.asarray(config.needle.direction)
+        sup = Supervisor(config)
+        sup.mode = Mode.INSERT
+        near = StateEstimate(1.0, tip, np.zeros(3), np.eye(3) * 1e-8, TrackingStatus.TRACKING, confirmed_depth=1.0)
+        offsets = sup.step(1.0, _stages(needle_velocity=0.001), near).probe_offsets[:, 1]
+        assert bool(np.ptp(offsets) > 0.0) is dithers
+
+
 def test_no_echo_elevation_or_dither_for_a_needle_crossing_the_plane():
     """Out of plane the slice cuts the shaft behind the tip: the echo does not peak at the tip, so
     neither the fit nor the dither is used."""

@@ -13,7 +13,7 @@ def test_tracked_target_follows_the_tissue_motion_in_the_plane():
     scanner = SimulatedScanner(world)
     imaging = ImagingModel(world.geometry, np.zeros(3), 3e-3)
     target = world.entry + 0.05 * world.direction
-    tracked = TissueTarget(imaging, target)
+    tracked = TissueTarget(imaging, target, world.direction)
     tracked.init(scanner.read(), world.probe_pose())
     errors, motion = [], []
     for _ in range(100):                   # 3.3 s: most of a breathing period
@@ -24,3 +24,34 @@ def test_tracked_target_follows_the_tissue_motion_in_the_plane():
         motion.append(np.linalg.norm(truth - target))
     assert max(motion) > 1.5e-3             # the tissue really moved
     assert max(errors) < 0.15e-3 and np.mean(errors) < 0.08e-3
+
+
+def test_tracked_target_stays_put_while_the_needle_arrives_and_its_shadow_falls_below_it():
+    """Static tissue: the needle's shadow darkens the speckle straight below the target as the tip
+    arrives; the patches beyond the target and the median keep the target where it was marked."""
+    import math
+    import tomllib
+
+    from needle.config import validate
+    from needle.scenarios.schema import DEFAULT_SCENARIO, Scenario
+    from needle.scenarios.target_tracking import patch_offsets
+
+    scenario = validate(Scenario, tomllib.loads(DEFAULT_SCENARIO.read_text()), source="default")
+    world = World(scenario.world, seed=0)
+    imaging = ImagingModel.from_config(scenario.control.probe, world.geometry)
+    target = world.entry + scenario.insertion.target_depth * world.direction
+    offsets = patch_offsets(imaging, world.direction)
+    assert any(o[0] > 0 for o in offsets) and all(o[0] >= 0 for o in offsets)   # beyond, on the travel side
+    scanner = SimulatedScanner(world)
+    tracked = TissueTarget(imaging, target, world.direction)
+    depth, t, errors = scenario.insertion.target_depth - 10e-3, 0.0, []
+    while depth < scenario.insertion.target_depth or t < 12.0:
+        world.axes["needle"].reset(depth)
+        world._smooth_depth = world._stuck_depth = depth       # no lag: the tip at the encoder depth
+        tip = world.needle_tip()
+        world.axes["probe_x"].reset(float(tip[0]))              # the probe follows the tip, with a dither
+        world.axes["probe_y"].reset(float(tip[1]) - 0.3e-3 + 0.1e-3 * math.sin(2 * math.pi * t))
+        errors.append(np.linalg.norm(tracked.update(scanner.read(), world.probe_pose()) - target))
+        t += 1.0 / 30.0
+        depth = min(scenario.insertion.target_depth, depth + 1e-3 / 30.0)
+    assert max(errors) < 0.1e-3 and np.mean(errors[-30:]) < 0.05e-3     # a patch below alone: 0.13 and 0.07 mm
