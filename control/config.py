@@ -12,6 +12,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from needle.config import StrictModel
+from needle.control.elevation import ElevationConfig
 
 Vector3 = tuple[float, float, float]
 
@@ -251,9 +252,17 @@ class ControlConfig(StrictModel):
     supervisor: SupervisorConfig = SupervisorConfig()
     plausibility: PlausibilityConfig = PlausibilityConfig()
     safety: SafetyConfig = SafetyConfig()
+    elevation: ElevationConfig = ElevationConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> "ControlConfig":
+        # the echo fit models the beam's core (control/elevation.py); a dither reaching the slice's
+        # edge would put the tip into the speckle on every swing
+        dither, most = self.elevation.dither_amplitude, self.probe.slice_thickness / 4.0
+        if dither >= most:
+            raise ValueError(f"elevation.dither_amplitude {dither * 1e3:g} mm must be below half the slice's "
+                             f"half-width (probe.slice_thickness / 4 = {most * 1e3:g} mm), or the tip leaves the "
+                             f"beam's core on every swing")
         needle = self.limits.needle
         if self.supervisor.insertion_speed > needle.max_velocity:
             raise ValueError(f"supervisor.insertion_speed {self.supervisor.insertion_speed} exceeds "

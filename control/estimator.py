@@ -59,7 +59,7 @@ from needle.geometry import ImageGeometry
 from needle.perception.types import TipObservation
 
 from needle.control.config import ControlConfig
-from needle.control.elevation import (DriftFix, EchoSample, ElevationConfig, drift_rate, echo_locates_tip,
+from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_locates_tip,
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.model import AxialLag, ImagingModel, NeedleModel
@@ -129,11 +129,10 @@ class TipEstimator:
     """Feed encoder samples and tip observations as they arrive; ask for `estimate(t)`."""
 
     def __init__(self, config: ControlConfig, geometry: ImageGeometry | None = None,
-                 on_event: Optional[Callable[[Event], None]] = None,
-                 elevation: ElevationConfig | None = None):
+                 on_event: Optional[Callable[[Event], None]] = None):
         self.config = config
         self.cfg = config.estimator
-        self.elevation = elevation or ElevationConfig()
+        self.elevation = config.elevation
         self.needle = NeedleModel.from_config(config.needle)
         # the echo locates the tip only for a needle near the imaging plane
         self._echo_elevation = echo_locates_tip(self.needle.direction, self.elevation)

@@ -33,7 +33,7 @@ from needle.events import Event, Fault, Severity
 from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
-from needle.control.elevation import ElevationConfig, dither, echo_locates_tip
+from needle.control.elevation import dither, echo_locates_tip
 from needle.control.model import AxialLag, NeedleModel, braking_distance
 from needle.control.reachability import Workspace
 from needle.control.types import StateEstimate, TrackingStatus
@@ -138,10 +138,10 @@ def tip_sigma_max(estimate: StateEstimate) -> float:
 
 class Supervisor:
     def __init__(self, config: ControlConfig, on_event: Optional[Callable[[Event], None]] = None,
-                 geometry: ImageGeometry | None = None, elevation: ElevationConfig | None = None):
+                 geometry: ImageGeometry | None = None):
         self.config = config
         self.cfg = config.supervisor
-        self.elevation = elevation or ElevationConfig()
+        self.elevation = config.elevation
         self.needle = NeedleModel.from_config(config.needle)
         # the probe dithers only where the echo locates the tip (a needle near the imaging plane)
         self._dither = echo_locates_tip(self.needle.direction, self.elevation)

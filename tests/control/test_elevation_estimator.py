@@ -107,10 +107,10 @@ def test_search_starts_on_the_side_the_drift_points_to():
 
 def test_inserting_probe_dithers_and_leads_by_the_drift():
     config = ControlConfig()
-    elevation = ElevationConfig()
+    elevation = config.elevation
     offsets = []
     for drift in (0.0, 0.2):
-        sup = Supervisor(config, elevation=elevation)
+        sup = Supervisor(config)
         sup.mode = Mode.INSERT
         offsets.append(sup.step(1.0, _stages(needle_velocity=0.002), _estimate(1.0, drift)).probe_offsets[:, 1])
     still, leading = offsets
@@ -134,6 +134,24 @@ def test_no_dither_within_the_approach_distance_of_the_target():
         near = StateEstimate(1.0, tip, np.zeros(3), np.eye(3) * 1e-8, TrackingStatus.TRACKING, confirmed_depth=1.0)
         offsets = sup.step(1.0, _stages(needle_velocity=0.001), near).probe_offsets[:, 1]
         assert bool(np.ptp(offsets) > 0.0) is dithers
+
+
+def test_elevation_settings_come_from_the_scenario_and_bad_ones_are_refused():
+    from needle.config import loads_toml
+    from needle.errors import ConfigError
+    from needle.scenarios.schema import Scenario
+    import pytest
+
+    scenario = loads_toml("[control.elevation]\nwindow = 1.5\ndither_amplitude = 0.05e-3\n", Scenario, source="t.toml")
+    config = scenario.control
+    assert config.elevation.window == 1.5
+    assert TipEstimator(config).elevation.window == 1.5 and Supervisor(config).elevation.dither_amplitude == 0.05e-3
+    for text, words in (("window = -1.0", "window"), ("relative_floor = 1.5", "relative_floor"),
+                        ("dither_amplitude = 0.6e-3", "dither_amplitude"), ("windows = 1.0", "windows")):
+        with pytest.raises(ConfigError) as error:
+            loads_toml("[control.elevation]\n" + text + "\n", Scenario, source="t.toml")
+        message = str(error.value)
+        assert "\n" not in message.strip() and words in message and "t.toml" in message
 
 
 def test_no_echo_elevation_or_dither_for_a_needle_crossing_the_plane():
