@@ -39,6 +39,9 @@ class _EncoderBased:
     def add_encoder(self, sample) -> None:
         self.encoders.add(sample)
 
+    def add_tissue_motion(self, t: float, displacement) -> None:
+        """The baselines compare against the fused estimator as they are: neither follows tissue motion."""
+
     def _ready(self) -> None:
         if not all(self.encoders.has(a) for a in AXES):
             raise DataError("estimator: no sample yet from every stage encoder (needle, probe_x, probe_y, probe_z)")

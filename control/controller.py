@@ -100,13 +100,17 @@ class ControlLoop:
         self._tracker_time = arrival if self._tracker_time is None else max(self._tracker_time, arrival)
         return self.estimator.add_observation(obs, now)
 
-    def set_target(self, target) -> None:
+    def set_target(self, target, t_acquired: float | None = None) -> None:
         """The target point in W now (a point of the tissue: it moves with the tissue motion the image
-        shows); the supervisor steers to it from the next plan on."""
+        shows); the supervisor steers to it from the next plan on. With `t_acquired` (the time of the
+        image it was tracked in), its displacement from where it was marked is the tissue motion the
+        estimator follows the tip with."""
         target = np.asarray(target, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise DataError(f"control: target must be three finite coordinates in m, got {target.tolist()}")
         self.supervisor.target = target
+        if t_acquired is not None:
+            self.estimator.add_tissue_motion(float(t_acquired), target - np.asarray(self.config.supervisor.target))
 
     def request(self, trigger: Trigger) -> None:
         self.supervisor.request(trigger)

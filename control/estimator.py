@@ -25,6 +25,11 @@ Measurements
   drift per metre of insertion (bending with a rolled bevel); the prediction moves the tip (and its
   offset) by it as the needle encoder advances.
 
+Tissue motion: the filter works with the tissue at rest. Each observation is moved back by the part
+of the tissue displacement the image shows (the tracked target's, given with each image) that the
+embedded tip follows (the coupling, fitted from the fused observations: control/tissue_motion.py)
+before anything judges or fuses it, and the estimate is moved forward by it again.
+
 Trust: an observation is fused only if it can be the tip (control/plausibility.py: inside the region
 the encoder depth, the calibrated axis and the bending bound allow, and not in a plane the predicted
 tip is out of), passes the chi-square gate, and belongs to a confirmed track. After a loss (and at
@@ -59,6 +64,7 @@ from needle.geometry import ImageGeometry
 from needle.perception.types import TipObservation
 
 from needle.control.config import ControlConfig
+from needle.control.tissue_motion import TissueMotion
 from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_locates_tip,
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
@@ -159,6 +165,8 @@ class TipEstimator:
         self._var_slice = self.imaging.slice_thickness ** 2 / 12.0
         self._transitions: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._rejections: dict[int, Rejection] = {}   # why _apply rejected an observation (for its event)
+        self.tissue = TissueMotion(config.tissue)
+        self._residuals: dict[int, tuple] = {}         # (t, depth, residual) of a fused observation, for the coupling
         self._was_confirmed = False
 
     # ----------------------------------------------------------------- inputs
@@ -170,6 +178,10 @@ class TipEstimator:
             while len(self._lag_t) > 2 and self._lag_t[1] < sample.t - self.cfg.encoder_history:
                 self._lag_t.popleft()
                 self._lag_v.popleft()
+
+    def add_tissue_motion(self, t: float, displacement) -> None:
+        """The tissue's in-plane displacement the image of time t shows (W, m; control/tissue_motion.py)."""
+        self.tissue.add(t, displacement)
 
     def lag_at(self, t: float) -> float:
         """The modelled compression lag at time t (from the needle encoder's velocity), m."""
@@ -207,6 +219,9 @@ class TipEstimator:
                              f"tip observation at {obs.t_acquired:.3f} s rejected (Mahalanobis^2 {d2:.1f} > "
                              f"gate {self.gate:.1f})", Severity.WARNING, {"mahalanobis2": d2}))
         rejection = self._rejections.pop(id(obs), None)
+        residual = self._residuals.pop(id(obs), None)
+        if outcome is Outcome.ACCEPTED and residual is not None:
+            self.tissue.add_residual(*residual)
         if outcome is Outcome.IMPLAUSIBLE and rejection is not None:
             self._emit(Event(now, SOURCE, "OBSERVATION_IMPLAUSIBLE",
                              f"tip observation at {obs.t_acquired:.3f} s (confidence {obs.confidence:.2f}) rejected: "
@@ -218,6 +233,7 @@ class TipEstimator:
                              f"(at {obs.t_acquired:.3f} s)", Severity.INFO))
         self._was_confirmed = state.confirmed
         self._rejections.clear()
+        self._residuals.clear()
         return ObservationResult(outcome, d2, len(later), rejection)
 
     # ---------------------------------------------------------------- outputs
@@ -229,7 +245,10 @@ class TipEstimator:
         state = self._latest_state(t)
         state = self._step(state, t)
         status = self._status(state, t)
-        return StateEstimate(t=t, tip_position=state.x[_P].copy(), tip_velocity=state.x[_V].copy(),
+        # the filter works with the tissue at rest; the tip is where the tissue has carried it
+        shift = self.tissue.tip_shift(t)
+        carried = self.tissue.coupling * self.tissue.velocity(t)
+        return StateEstimate(t=t, tip_position=state.x[_P] + shift, tip_velocity=state.x[_V] + carried,
                              covariance=state.P[_P, _P].copy(), status=status,
                              kinematic_offset=state.x[_B].copy(),
                              confirmed_depth=state.confirmed_depth, elevation_drift=state.drift)
@@ -330,13 +349,16 @@ class TipEstimator:
         pose = self.imaging.probe_pose(*(self.encoders.at(a, obs.t_acquired)[0]
                                          for a in ("probe_x", "probe_y", "probe_z")))
         u, v = obs.tip
-        z_world = self.imaging.pixel_to_world(u, v, pose)
+        seen = self.imaging.pixel_to_world(u, v, pose)
+        # where the tip would be with the tissue at rest (its elevation, the probe's, is not moved)
+        z_rest = seen - self.tissue.tip_shift(obs.t_acquired)
         g = self.imaging.geometry
         depth = self.encoders.at("needle", obs.t_acquired)[0]
         lag = self.lag_at(obs.t_acquired)
+        self._residuals[id(obs)] = (obs.t_acquired, depth, seen - self.needle.kinematic_tip(depth - lag))
         half_slice = self.imaging.slice_thickness / 2.0
         noise = 3.0 * self.cfg.pixel_sigma * max(g.spacing_x, g.spacing_z)
-        rejection = (self.region.check(z_world, half_slice, depth, lag, noise)
+        rejection = (self.region.check(z_rest, half_slice, depth, lag, noise)
                      or out_of_plane(float(state.x[1]), float(np.sqrt(max(state.P[1, 1], 0.0))), pose.y, half_slice))
         if rejection is not None:
             return self._reject(state, obs, rejection)
@@ -346,14 +368,14 @@ class TipEstimator:
                      scale * g.spacing_z ** 2 + probe_var])
         # gate on the two coordinates the image measures (x, z), before any update
         rows = [0, 2]
-        innovation = z_world[rows] - state.x[rows]
+        innovation = z_rest[rows] - state.x[rows]
         S = state.P[np.ix_(rows, rows)] + R[np.ix_(rows, rows)]
         d2 = float(innovation @ np.linalg.solve(S, innovation))
         if not d2 <= self.gate:
             state = replace(state, rejections=state.rejections + 1)
             return self._widen_if_lost(state, obs.t_acquired), d2, Outcome.GATED
-        offset = self.region.along_path_offset(z_world, depth, lag)
-        sighting = (depth, lag, z_world)
+        offset = self.region.along_path_offset(z_rest, depth, lag)
+        sighting = (depth, lag, z_rest)
         if not state.confirmed:
             behind = self._behind_reference(state, offset, depth, slack=self.pcfg.consistency_tolerance)
             if behind > self.blind_advance:
@@ -362,7 +384,7 @@ class TipEstimator:
             streak = state.streak + 1 if consistent else 1
             mean = offset if offset is None or streak == 1 or state.candidate_offset is None else \
                 state.candidate_offset + (offset - state.candidate_offset) / streak
-            pending = (state.pending_echoes if streak > 1 else ()) + self._echo_sample(obs, z_world, depth)
+            pending = (state.pending_echoes if streak > 1 else ()) + self._echo_sample(obs, z_rest, depth)
             if streak < self.pcfg.confirm_observations:
                 return replace(state, streak=streak, candidate=sighting, candidate_offset=mean, rejections=0,
                                misses=0, pending_echoes=pending), d2, Outcome.CANDIDATE
@@ -376,12 +398,12 @@ class TipEstimator:
             return self._reject(state, obs, self._no_progress(behind))
         reference = self._follow_reference(state, smoothed, depth)
         if state.confirmed:
-            echoes = state.echoes + self._echo_sample(obs, z_world, depth)
+            echoes = state.echoes + self._echo_sample(obs, z_rest, depth)
         else:
             echoes = state.echoes + state.pending_echoes
         echoes = tuple(e for e in echoes if obs.t_acquired - e.t <= self.elevation.window)
         elevation = self._elevation(state, echoes, depth)
-        z = z_world.copy()
+        z = z_rest.copy()
         # Successive elevation measurements are not independent (the same samples make many fixes; the
         # tip sits at one elevation inside the slice for many frames), so averaging them must not shrink
         # the elevation variance below that of one of them: one fix's variance, or the slice's (unless

@@ -120,7 +120,7 @@ def _apply(loop: ControlLoop, result: ReplayResult, record) -> bool:
     elif kind == "request":
         loop.request(Trigger(p["trigger"]))
     elif kind == "target":
-        loop.set_target(p["point"])
+        loop.set_target(p["point"], t)
     elif kind == "fault":
         loop.supervisor.report_fault(Fault(p["t"], p["source"], p["code"], p["message"], Severity(p["severity"]),
                                            p.get("data") or {}, p.get("reaction", "")))

@@ -313,7 +313,7 @@ class ClosedLoopRun:
             return
         pose = self.world.probe_pose() if frame.probe_pose is None else frame.probe_pose
         point = self.target.update(frame, pose)
-        self.loop.set_target(point)
+        self.loop.set_target(point, frame.t_acquired)
         self.recorder.journal("target", frame.t_acquired, {"point": [float(v) for v in point]})
 
     def _acquire(self):
