@@ -5,6 +5,8 @@ Every config schema is a pydantic model deriving from `StrictModel` (unknown key
 """
 from __future__ import annotations
 
+import copy
+
 import tomllib
 from pathlib import Path
 from typing import Any, TypeVar
@@ -66,6 +68,17 @@ def validate(model: type[M], data: dict[str, Any], source: str = "<config>") -> 
         return model.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(validation_message(source, exc)) from None
+
+
+def deep_merge(base: dict, extra: dict) -> dict:
+    """`base` with `extra` laid over it: tables merge key by key, every other value is replaced."""
+    merged = copy.deepcopy(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

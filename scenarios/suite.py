@@ -17,7 +17,6 @@ Each run is validated as a Scenario before anything runs, so a bad suite fails a
 """
 from __future__ import annotations
 
-import copy
 import itertools
 import json
 import statistics
@@ -29,7 +28,7 @@ from typing import Any
 
 from pydantic import Field
 
-from needle.config import StrictModel, read_toml, validate
+from needle.config import StrictModel, deep_merge, read_toml, validate
 from needle.errors import ConfigError
 from needle.scenarios.run_folder import folder_name, new_run_folder
 from needle.scenarios.schema import DEFAULT_SCENARIO, SCENARIO_DIR, Scenario
@@ -52,16 +51,6 @@ class SuiteFile(StrictModel):
     runs: tuple[SuiteRun, ...] = ()
 
 
-def _merge(base: dict, extra: dict) -> dict:
-    merged = copy.deepcopy(base)
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = copy.deepcopy(value)
-    return merged
-
-
 def _set(data: dict, dotted: str, value) -> dict:
     keys = dotted.split(".")
     patch: dict = {}
@@ -69,7 +58,7 @@ def _set(data: dict, dotted: str, value) -> dict:
     for key in keys[:-1]:
         node = node.setdefault(key, {})
     node[keys[-1]] = value
-    return _merge(data, patch)
+    return deep_merge(data, patch)
 
 
 def _label(value) -> str:
@@ -95,7 +84,7 @@ def expand(path: Path) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
         base = tomllib.loads(DEFAULT_SCENARIO.read_text())
     else:
         base = read_toml((path.parent / suite.base).resolve())
-    base = _merge(base, suite.overrides)
+    base = deep_merge(base, suite.overrides)
     variants: list[tuple[str, dict]] = []
     if suite.grid:
         keys = list(suite.grid)
@@ -106,7 +95,7 @@ def expand(path: Path) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
             variants.append(("_".join(_label(v) for v in values), data))
     for run in suite.runs:
         extra = run.model_dump(exclude={"name"})
-        variants.append((run.name, _merge(base, extra)))
+        variants.append((run.name, deep_merge(base, extra)))
     if not variants:
         variants.append((suite.name, base))
     scenarios = []

@@ -5,11 +5,12 @@ A TOML file given with `needle train --config FILE` holds the same keys; `preset
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal, Optional
 
 from pydantic import Field
 
-from needle.config import StrictModel, read_toml, validate
+from needle.config import StrictModel, deep_merge, read_toml, validate
 from needle.errors import ConfigError
 from needle.perception.training.samples import AugmentConfig
 
@@ -53,6 +54,21 @@ PRESETS = {
 }
 
 
+def recipe_file(path: Path, within: tuple[Path, ...] = ()) -> dict:
+    """A recipe TOML with its `base` recipe (a path relative to it) laid under it, tables merged key by
+    key: a variant names only what it changes."""
+    data = read_toml(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: key 'base' must be the path of another recipe file, got {base!r}")
+    base_path = path.parent / base
+    if base_path.resolve() in (*within, path.resolve()):
+        raise ConfigError(f"{path}: 'base' leads back to {base_path}: recipes cannot include each other")
+    return deep_merge(recipe_file(base_path, (*within, path.resolve())), data)
+
+
 def train_config(name_or_path: str | None, **overrides) -> TrainConfig:
     """`name_or_path`: a preset name ('paper', 'lite') or a TOML file; overrides win (None is skipped)."""
     values: dict = {}
@@ -60,7 +76,7 @@ def train_config(name_or_path: str | None, **overrides) -> TrainConfig:
     if name_or_path is None or name_or_path in PRESETS:
         values = dict(PRESETS[name_or_path or "lite"])
     else:
-        data = read_toml(name_or_path)
+        data = recipe_file(Path(name_or_path))
         base = data.get("preset", "custom")
         if base not in (*PRESETS, "custom"):
             raise ConfigError(f"{name_or_path}: key 'preset': got {base!r}, allowed: paper, lite, custom")

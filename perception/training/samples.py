@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from needle.config import StrictModel
 from needle.perception.datasets.got10k import Sequence
@@ -46,6 +46,20 @@ class AugmentConfig(StrictModel):
     # Beyond the square crop's corner (0.71 sides) plus a box: the tip is outside whatever the direction.
     absent_distance: tuple[float, float] = Field((0.8, 1.4), description="its centre's distance from the tip, "
                                                  "in search sides")
+    # Zoom: the template and the search crop of a sample both taken from a region `zoom` times wider
+    # (log-uniform in the range), the box enlarged with them, so that the box keeps its share of the
+    # crop. The needle, the tip and the speckle then look finer relative to the box than the renderer
+    # draws them, as on a scanner with a finer beam or a display with more pixels per mm: the fast
+    # renderer's grain is at least 0.7 / 1.1 display px (axial / lateral PSF), a beamformed image's
+    # can be below that. (1, 1): off.
+    zoom_range: tuple[float, float] = Field((1.0, 1.0), description="crop-and-box enlargement range (>= 1)")
+
+    @model_validator(mode="after")
+    def _zoom_order(self) -> "AugmentConfig":
+        lo, hi = self.zoom_range
+        if not 1.0 <= lo <= hi <= 4.0:
+            raise ValueError(f"zoom_range {self.zoom_range} must satisfy 1 <= low <= high <= 4")
+        return self
 
 
 @dataclass(frozen=True)
@@ -118,14 +132,18 @@ class TrackingSamples(torch.utils.data.Dataset):
     def _side(self, sequence: Sequence) -> float:
         return search_region_side(sequence.boxes[0], self.tracker)
 
-    def template(self, s: int) -> np.ndarray:
-        if s not in self._templates:
-            sequence = self.sequences[s]
-            box = sequence.boxes[0]
-            side = self._side(sequence) * self.model.template_size / self.model.search_size
-            centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
-            self._templates[s] = crop(sequence.load_image(0), centre, side, self.model.template_size)
-        return self._templates[s]
+    def template(self, s: int, zoom: float = 1.0) -> np.ndarray:
+        """The sequence's template (its first frame at the init box); zoomed ones are not cached."""
+        if zoom == 1.0 and s in self._templates:
+            return self._templates[s]
+        sequence = self.sequences[s]
+        box = sequence.boxes[0]
+        side = zoom * self._side(sequence) * self.model.template_size / self.model.search_size
+        centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
+        patch = crop(sequence.load_image(0), centre, side, self.model.template_size)
+        if zoom == 1.0:
+            self._templates[s] = patch
+        return patch
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         ref = self.refs[index]
@@ -139,6 +157,14 @@ class TrackingSamples(torch.utils.data.Dataset):
         image = sequence.load_image(ref.stored)
         aug = self.augment
         present = True
+        zoom = 1.0
+        target = np.asarray(raw_boxes[ref.raw], dtype=float)
+        if aug is not None and aug.zoom_range[1] > 1.0:
+            zoom = float(np.exp(rng.uniform(*np.log(aug.zoom_range))))
+            side *= zoom
+            # the box grows about its centre with the crops (it keeps its share of the search region)
+            target = np.array([target[0] - (zoom - 1) * target[2] / 2, target[1] - (zoom - 1) * target[3] / 2,
+                               zoom * target[2], zoom * target[3]])
         if aug is not None:
             side *= float(np.exp(rng.uniform(-aug.scale_log_range, aug.scale_log_range)))
             if rng.random() < aug.absent_probability:
@@ -153,12 +179,11 @@ class TrackingSamples(torch.utils.data.Dataset):
             search = cv2.GaussianBlur(search, (0, 0), float(rng.uniform(0.3, aug.blur_sigma_max)))
         if aug is not None:
             search = photometric(search, aug, rng)
-        box = np.asarray(box_to_crop(raw_boxes[ref.raw], tuple(centre), side, self.model.search_size),
-                         dtype=np.float32)
+        box = np.asarray(box_to_crop(target, tuple(centre), side, self.model.search_size), dtype=np.float32)
         motion = descriptor_from_boxes(history, self.model.motion_length, self.model.motion) \
             if self.model.motion_tokens else np.zeros((0, 2), np.float32)
         return {
-            "template": torch.from_numpy(self.template(ref.sequence)).float().div(255).unsqueeze(0),
+            "template": torch.from_numpy(self.template(ref.sequence, zoom)).float().div(255).unsqueeze(0),
             "search": torch.from_numpy(search).float().div(255).unsqueeze(0),
             "motion": torch.from_numpy(np.ascontiguousarray(motion, dtype=np.float32)),
             "box": torch.from_numpy(box),

@@ -37,6 +37,26 @@ def test_absent_crops_miss_the_tip_and_present_ones_hold_it(quick_dataset):
         assert bool(item["present"]) and 0 <= x + w / 2 <= size and 0 <= y + h / 2 <= size
 
 
+def test_zoom_takes_both_crops_wider_and_keeps_the_box_share(quick_dataset):
+    """Zoom 2 (fixed): the box keeps its size in the crop, the crops show twice the image region (the
+    image content at half the scale), and the template is zoomed with the search crop."""
+    steady = dict(shift_fraction=0.0, scale_log_range=0.0, blur_probability=0.0, motion_noise_px=0.0)
+    plain, zoomed = _samples(quick_dataset, **steady), _samples(quick_dataset, zoom_range=(2.0, 2.0), **steady)
+    a, b = plain[3], zoomed[3]
+    (xa, ya, wa, ha), (xb, yb, wb, hb) = a["box"].tolist(), b["box"].tolist()
+    assert abs(wb - wa) < 1e-3 and abs(hb - ha) < 1e-3                       # the box's share is kept
+    size = plain.model.search_size
+    # the tip's offset from the crop's centre (its motion since the last frame) halves with the scale
+    assert abs((xb + wb / 2 - size / 2) - (xa + wa / 2 - size / 2) / 2) < 1e-3
+    assert float(b["scale"]) == pytest.approx(2.0 * float(a["scale"]))       # twice the image px per crop px
+    half = torch.nn.functional.interpolate(a["search"][None], scale_factor=0.5, mode="area")[0]
+    middle = b["search"][:, size // 4: size // 4 + size // 2, size // 4: size // 4 + size // 2]
+    assert float((half - middle).abs().mean()) < 0.05                        # the same content at half scale
+    assert not torch.equal(a["template"], b["template"])
+    with pytest.raises(ValueError, match="zoom_range"):
+        AugmentConfig(zoom_range=(0.5, 2.0))
+
+
 def test_absent_samples_train_no_box_and_a_zero_score():
     boxes = torch.tensor([[50.0, 50.0, 10.0, 10.0], [50.0, 50.0, 10.0, 10.0]])
     present = torch.tensor([True, False])
@@ -79,3 +99,19 @@ def test_the_per_submap_experiment_trains_the_old_layout_and_the_others_the_glob
 
     assert model_config_of(train_config(str(EXPERIMENTS / "randomised-per-submap.toml"))).xcorr_scan == "per_submap"
     assert model_config_of(train_config(str(EXPERIMENTS / "randomised-robust.toml"))).xcorr_scan == "global"
+
+
+def test_a_recipe_names_its_base_and_only_what_it_changes(tmp_path):
+    from needle.errors import ConfigError
+
+    (tmp_path / "base.toml").write_text('preset = "lite"\nthreads = 1\n[augment]\ngain_log_range = 0.3\nnoise_probability = 0.3\n')
+    (tmp_path / "variant.toml").write_text('base = "base.toml"\nepochs = 3\n[augment]\nnoise_probability = 0.0\n')
+    config = train_config(str(tmp_path / "variant.toml"))
+    assert (config.epochs, config.threads) == (3, 1)
+    assert (config.augment.gain_log_range, config.augment.noise_probability) == (0.3, 0.0)   # tables merge
+    (tmp_path / "base.toml").write_text('base = "variant.toml"\n')
+    with pytest.raises(ConfigError, match="cannot include each other"):
+        train_config(str(tmp_path / "variant.toml"))
+    (tmp_path / "odd.toml").write_text("base = 3\n")
+    with pytest.raises(ConfigError, match="key 'base'"):
+        train_config(str(tmp_path / "odd.toml"))
