@@ -1,7 +1,8 @@
 # The two commands of the README:  `make run`  (set up, then the default closed-loop scenario)
 #                                  `make test` (set up, then the test suite)
 # Set-up is a local virtual environment in .venv. torch is installed first as the CPU build
-# (torch==2.13.0) so that the project's `torch>=2.6` requirement never pulls a CUDA build.
+# (torch==2.13.0) so that the project's `torch>=2.6` requirement never pulls a CUDA build; every other
+# dependency at the tested version of constraints.txt.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -13,11 +14,11 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml setup.py
+$(STAMP): pyproject.toml setup.py constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH)"
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
 run: $(STAMP)
