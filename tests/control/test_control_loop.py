@@ -2,7 +2,6 @@
 tracker: a full insertion, a tracking loss with search and reacquisition, and adversarial MPCs."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -98,7 +97,9 @@ def test_full_insertion_reaches_the_target_without_overshoot(plant_cls):
     lateral, elevation, _ = bench.plant.imaging.plane_offsets(bench.plant.true_tip(), bench.plant.probe_pose())
     assert abs(elevation) < bench.config.probe.slice_thickness / 2 and abs(lateral) < 1e-3
     last = bench.plans[-1]
-    assert last.lateral_miss >= 0.0 and math.isfinite(last.lateral_miss)
+    # and the last plan saw the target on the insertion line through the estimated tip (within the
+    # lateral drift that bevel bending leaves here, ~1.4 mm: a 1-DOF needle stage cannot steer it back)
+    assert last.lateral_miss < 2e-3, last.lateral_miss
     # then retract back to the entry point
     bench.loop.request(Trigger.RETRACT)
     bench.run(15.0, until=lambda b: b.loop.mode is Mode.IDLE)

@@ -254,7 +254,12 @@ def run_row(row: Row, out: Path, t_fault: float = T_FAULT) -> Outcome:
         p0 = float(np.interp(event.t, t, pos))
         peak = int(np.flatnonzero(after)[np.argmax(pos[after])])
         stopping = max(0.0, float(pos[peak] - p0))          # forward travel after detection
-        advance = float(np.max(pos[peak:]) - pos[peak])      # 0 by construction; kept for the table
+        # once the braking needle is at rest (by its positions: a jammed axis' velocity is the sim's), how
+        # far it moved forward again (0 when it stays stopped)
+        speed = np.abs(np.gradient(pos, t)) if len(t) > 1 else np.zeros_like(pos)
+        slow = np.flatnonzero(after & (speed <= REST_SPEED))
+        rest = int(slow[0]) if slow.size else None
+        advance = None if rest is None else max(0.0, float(np.max(pos[rest:]) - pos[rest]))
     return Outcome(row, out, result.metrics, result.events, t, pos, vel,
                    None if event is None else float(event.t), None if event is None else event.code,
                    stopping, advance, list(run.recorder.series["t"]),

@@ -34,8 +34,10 @@ def test_fault_matrix_row(row, tmp_path):
     assert outcome.detected_at >= T_FAULT - 1e-9
     # the needle: braking travel only, then at rest until the end
     assert outcome.stopping_distance is not None and 0.0 <= outcome.stopping_distance < MAX_STOPPING
+    # once at rest after the detection, it never moves forward again
+    assert outcome.advance_after_rest is not None, "the needle never came to rest after the detection"
+    assert outcome.advance_after_rest <= 1e-6, outcome.advance_after_rest
     after = outcome.t >= outcome.detected_at
-    assert np.max(outcome.needle[after]) <= outcome.needle[after][0] + outcome.stopping_distance + 1e-12
     assert outcome.final_motion[0] <= REST_SPEED * 0.1    # at rest (positions: a jammed axis' velocity is the sim's)
     assert outcome.needle[-1] >= np.max(outcome.needle[after]) - 1e-4     # held where it stopped
     # the designed safe state

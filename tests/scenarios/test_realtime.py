@@ -124,7 +124,11 @@ mock_process = true
     # observations came back from the tracker process, stamped with their measured latency
     assert metrics["compute_s"]["tracker"]["count"] > 10
     lateness = metrics["deadline_lateness_s"]["drive_cycle"]
-    assert lateness["count"] > 20 and metrics["deadline_misses"]["drive_cycle"] <= lateness["count"]
+    assert lateness["count"] > 20
+    # the miss count and the lateness figures agree: a cycle is missed exactly when it came late
+    misses, listed = metrics["deadline_misses"]["drive_cycle"], metrics["deadline_missed_at_s"].get("drive_cycle", [])
+    assert (misses == 0) == (lateness["max"] == 0.0), (misses, lateness)
+    assert len(listed) == min(misses, 20) and all(0 <= t <= metrics["duration_s"] + 1 for t in listed)
     # on a busy machine the real-time loop may fall behind: then a fault stopped it, and says so
     if metrics["end_reason"].startswith("stopped"):
         assert metrics["faults"] and all(f["reaction"] for f in metrics["faults"])
@@ -147,8 +151,27 @@ def test_timer_bench_reports_each_rate(capsys):
     assert main(["bench", "timer", "--quick", "--json"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert set(figures) == {"30 Hz", "60 Hz", "90 Hz"}
-    assert figures["60 Hz"]["cycles"] == 120
-    assert 0 <= figures["60 Hz"]["median_ms"] <= figures["60 Hz"]["max_ms"]
+    assert [figures[f"{hz} Hz"]["cycles"] for hz in (30, 60, 90)] == [60, 120, 180]     # 2 s each
+
+
+def test_timer_bench_measures_the_lateness_of_each_wake_up(monkeypatch):
+    """On a fake clock whose sleeps overshoot by known amounts (1 ms, and 50 ms once): the figures are
+    those amounts, and the one wake-up later than a period is counted."""
+    from needle.scenarios import bench
+
+    clock = {"now": 100.0, "sleeps": 0}
+
+    def sleep(seconds):
+        clock["sleeps"] += 1
+        clock["now"] += seconds + (0.050 if clock["sleeps"] == 7 else 0.001)
+
+    monkeypatch.setattr(bench.time, "monotonic", lambda: clock["now"])
+    monkeypatch.setattr(bench.time, "sleep", sleep)
+    figures = bench.wakeup_lateness(30.0, 1.0)
+    assert figures["cycles"] == 30
+    assert figures["median_ms"] == pytest.approx(1.0) and figures["max_ms"] == pytest.approx(50.0)
+    # 50 ms > 33.3 ms; the cycle after it is due before that wake-up and comes 16.7 ms late: not a period
+    assert figures["late_by_a_period"] == 1
 
 
 def test_a_tracker_process_that_dies_stops_the_run_with_a_fault(tmp_path):
