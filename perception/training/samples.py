@@ -122,6 +122,7 @@ class TrackingSamples(torch.utils.data.Dataset):
         self.seed = seed
         self.epoch = 0
         self._templates: dict[int, np.ndarray] = {}
+        self._first_frames: dict[int, np.ndarray] = {}    # decoded once, for the zoomed templates
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -133,14 +134,20 @@ class TrackingSamples(torch.utils.data.Dataset):
         return search_region_side(sequence.boxes[0], self.tracker)
 
     def template(self, s: int, zoom: float = 1.0) -> np.ndarray:
-        """The sequence's template (its first frame at the init box); zoomed ones are not cached."""
+        """The sequence's template: its first frame at the init box, widened by `zoom`. The unzoomed one
+        is cached; a zoomed one is cropped per sample from the first frame, decoded once."""
         if zoom == 1.0 and s in self._templates:
             return self._templates[s]
         sequence = self.sequences[s]
+        first = self._first_frames.get(s)
+        if first is None:
+            first = sequence.load_image(0)
+            if zoom != 1.0:         # zoomed templates come back for every sample: keep the frame
+                self._first_frames[s] = first
         box = sequence.boxes[0]
         side = zoom * self._side(sequence) * self.model.template_size / self.model.search_size
         centre = (box[0] + box[2] / 2, box[1] + box[3] / 2)
-        patch = crop(sequence.load_image(0), centre, side, self.model.template_size)
+        patch = crop(first, centre, side, self.model.template_size)
         if zoom == 1.0:
             self._templates[s] = patch
         return patch
