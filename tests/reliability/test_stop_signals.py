@@ -133,12 +133,18 @@ def test_sigterm_to_the_process_group_of_a_realtime_dry_run(tmp_path, multicast_
     assert "HEARTBEAT_LOST" not in [f["code"] for f in metrics["faults"]]
 
 
+def _two_run_suite(folder: Path) -> Path:
+    """A suite of two runs of the held SIM scenario, 'first' and 'second'."""
+    (folder / "base.toml").write_text(SIM)
+    suite = folder / "two.toml"
+    suite.write_text('name = "two"\nbase = "base.toml"\n[[runs]]\nname = "first"\n[[runs]]\nname = "second"\n')
+    return suite
+
+
 def test_sigterm_stops_a_suite_after_its_current_run(tmp_path):
     """`needle run --suite` (the HIL dry run is a suite): the run in progress stops safely and writes its
     metrics; the later runs are not started."""
-    (tmp_path / "base.toml").write_text(SIM)
-    suite = tmp_path / "two.toml"
-    suite.write_text('name = "two"\nbase = "base.toml"\n[[runs]]\nname = "first"\n[[runs]]\nname = "second"\n')
+    suite = _two_run_suite(tmp_path)
     out = tmp_path / "suite"
     proc = subprocess.Popen([sys.executable, "-m", "needle.cli", "run", "--suite", str(suite), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -173,9 +179,7 @@ def test_a_signal_while_a_suite_run_writes_its_end_stops_the_suite(tmp_path, mon
     from needle.scenarios.stop_signals import StopSignal, stop_on_signals, uninterrupted
     from needle.scenarios.suite import run_suite
 
-    (tmp_path / "base.toml").write_text(SIM)
-    suite = tmp_path / "two.toml"
-    suite.write_text('name = "two"\nbase = "base.toml"\n[[runs]]\nname = "first"\n[[runs]]\nname = "second"\n')
+    suite = _two_run_suite(tmp_path)
     started = []
 
     def closing_run(scenario, out, checkpoint=None, **_):
