@@ -37,11 +37,12 @@ training-data: $(STAMP)
 	$(BIN)/needle synth --preset randomised --split test --frame-step 1 --max-frames 300 --out data/randomised_test_300
 
 # The cross-domain comparison (perception/training/campaigns/comparison.toml): the shipped recipe with
-# 2 seeds, the plain lite recipe, v3 (ConvX-Corr) with 2 seeds, v4 (no motion) and the per-submap scan,
+# 2 seeds (randomised-zoom.toml), v3 (ConvX-Corr) with 2 seeds, v4 (no motion), the per-submap scan and
+# the two recipes it was chosen against (robust, plain lite),
 # one budget, two at a time (~1.5 h each on the 2-core CPU); stop it any time and run it again to go
 # on. Then every finished run on the three test sets (make test-sets, make training-data) with NCC.
 CAMPAIGN := $(BIN)/python -m needle.perception.training.campaign
-SHIPPED_RUN ?= robust-s0
+SHIPPED_RUN ?= zoom-s0
 baselines: $(STAMP)
 	$(CAMPAIGN) perception/training/campaigns/comparison.toml
 	$(CAMPAIGN) perception/training/campaigns/comparison.toml --eval
