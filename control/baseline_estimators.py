@@ -18,8 +18,8 @@ import numpy as np
 from needle.control.config import ControlConfig
 from needle.control.encoder_history import EncoderHistory
 from needle.control.estimator import ObservationResult, Outcome
-from needle.control.model import ImagingModel, NeedleModel
-from needle.control.types import AXES, StateEstimate, TrackingStatus
+from needle.control.kinematics import ImagingModel, NeedleModel
+from needle.types import AXES, StateEstimate, TrackingStatus
 from needle.errors import DataError
 from needle.events import Event
 from needle.geometry import ImageGeometry

@@ -15,7 +15,7 @@ import numpy as np
 from needle.errors import DataError
 from needle.events import Event
 from needle.geometry import ImageGeometry
-from needle.perception.types import TipObservation
+from needle.types import StageCommand, StateEstimate, TipObservation, TrackingStatus
 
 from needle.control.config import ControlConfig
 from needle.control.encoder_history import EncoderSample
@@ -24,7 +24,6 @@ from needle.control.mpc import AXES, MPCProblem, MPCResult, NeedleProbeMPC
 from needle.control.safety import InputTimes, SafetyMonitor
 from needle.control.supervisor import MOTION_MODES, Intent, Mode, StageState, Supervisor, Trigger
 from needle.control.trajectory import TrajectoryGenerator
-from needle.control.types import StageCommand, StateEstimate, TrackingStatus
 
 
 @dataclass(frozen=True)

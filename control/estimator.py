@@ -61,16 +61,15 @@ from scipy.stats import chi2
 from needle.errors import DataError
 from needle.events import Event, Severity
 from needle.geometry import ImageGeometry
-from needle.perception.types import TipObservation
+from needle.types import StateEstimate, TipObservation, TrackingStatus
 
 from needle.control.config import ControlConfig
 from needle.control.tissue_motion import TissueMotion
 from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_locates_tip,
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
-from needle.control.model import AxialLag, ImagingModel, NeedleModel
+from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
 from needle.control.plausibility import Rejection, TipRegion, out_of_plane
-from needle.control.types import StateEstimate, TrackingStatus
 
 SOURCE = "control.estimator"
 _P, _V, _B = slice(0, 3), slice(3, 6), slice(6, 9)

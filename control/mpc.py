@@ -37,8 +37,8 @@ from needle.errors import ConfigError
 from needle.events import Event, Severity
 
 from needle.control.config import ControlConfig
-from needle.control.model import NeedleModel, brake
-from needle.control.types import AXES, StageCommand
+from needle.control.kinematics import NeedleModel, brake
+from needle.types import AXES, StageCommand
 
 SOURCE = "control.mpc"
 NEEDLE, PX, PY, PZ = range(4)

@@ -25,7 +25,7 @@ from typing import Optional
 import numpy as np
 
 from needle.control.config import ControlConfig
-from needle.control.model import NeedleModel
+from needle.control.kinematics import NeedleModel
 
 # The image sees the along-path motion only where the axis has a component in the image plane's
 # x-z directions; below this squared fraction (a needle nearly perpendicular to the plane) it cannot.

@@ -18,7 +18,7 @@ from needle.errors import ConfigError
 from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
-from needle.control.model import NeedleModel
+from needle.control.kinematics import NeedleModel
 
 PATH_STEP = 5e-4     # m between the nominal path points checked at load
 

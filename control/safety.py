@@ -28,9 +28,9 @@ import numpy as np
 from needle.events import Event, Fault
 
 from needle.control.config import AxisLimit, ControlConfig
-from needle.control.model import brake, braking_distance
+from needle.control.kinematics import brake, braking_distance
 from needle.control.supervisor import MOVING_AXES, Mode, tip_sigma_max
-from needle.control.types import AXES, StageCommand, StateEstimate, TrackingStatus
+from needle.types import AXES, StageCommand, StateEstimate, TrackingStatus
 
 SOURCE = "control.safety"
 IMAGING_MODES = frozenset({Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH, Mode.TARGET_REACHED})

@@ -34,9 +34,9 @@ from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
 from needle.control.elevation import dither, echo_locates_tip
-from needle.control.model import AxialLag, NeedleModel, braking_distance
+from needle.control.kinematics import AxialLag, NeedleModel, braking_distance
 from needle.control.reachability import Workspace
-from needle.control.types import StateEstimate, TrackingStatus
+from needle.types import StateEstimate, TrackingStatus
 
 SOURCE = "control.supervisor"
 

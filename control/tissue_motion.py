@@ -7,7 +7,7 @@ like a tip that does not move with the needle, and the filter's slow offset cann
 of a few millimetres per second.
 
 What a bench can see: the in-plane displacement of the tissue around the target (the tracked target,
-scenarios/target_tracking.py), given to the control loop with each image. The estimator works in
+scenarios/run/target_tracking.py), given to the control loop with each image. The estimator works in
 tissue-at-rest coordinates: an observation is moved back by `coupling * displacement` before
 anything else looks at it, and the estimate is moved forward by it again. The coupling is fitted
 from the observations themselves: over the last `window` seconds, the observed tip minus the

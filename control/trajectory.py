@@ -20,8 +20,8 @@ from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, R
 from needle.events import Event, Severity
 
 from needle.control.config import ControlConfig
-from needle.control.model import brake
-from needle.control.types import AXES, StageCommand
+from needle.control.kinematics import brake
+from needle.types import AXES, StageCommand
 
 SOURCE = "control.trajectory"
 _OK = (Result.Working, Result.Finished)

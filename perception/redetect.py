@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from needle.perception.types import NeedleAxis
+from needle.types import NeedleAxis
 
 REFERENCE_BOX_PX = 20.0        # the tip box the cue lengths below are written for
 RIDGE_HALF_WIDTH = 1.5         # px at the reference box: the bright line's half width

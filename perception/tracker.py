@@ -2,7 +2,7 @@
 -> TipObservation.
 
 Frames are duck-typed: anything with `.image` (H x W uint8, or H x W x 3) and `.t_acquired` (s), such as
-needle.drivers.types.Frame; a bare numpy image is accepted too (t_acquired = 0).
+needle.types.Frame; a bare numpy image is accepted too (t_acquired = 0).
 
 Cropping. The template is cut once at init around the initial box; every search crop is centred on the
 last estimate. Both use ONE resampling scale, fixed at init: search region side =
@@ -21,7 +21,7 @@ frame of a sequence: `require_every_frame` refuses sparse exports for it.
 
 Confidence. The model's raw score-map peak goes through the checkpoint's calibration
 (perception/calibration.py) to the probability that the tip is within 1 mm; `low_confidence` is a
-threshold on that probability. Each TipObservation carries both values and a status (perception/types.py).
+threshold on that probability. Each TipObservation carries both values and a status (needle/types.py).
 
 Coasting (off by default). While low, the reported box moves with the trusted motion for at most
 `lost_after_frames` frames and never leaves the image or its valid (non-black) area; then "lost".
@@ -50,7 +50,7 @@ from needle.perception import redetect
 from needle.perception.calibration import IDENTITY, Calibration
 from needle.perception.model import MambaXCTrack, MotionQueue
 from needle.perception.threads import cpu_threads
-from needle.perception.types import NeedleAxis, TipObservation
+from needle.types import NeedleAxis, TipObservation
 
 
 # A re-detection candidate the model is not confident about is taken only when the image shows a tip
@@ -70,7 +70,7 @@ class TrackerConfig(StrictModel):
     # CPU threads of the tracker's own forward passes, torch intra-op and the numba scan together
     # (perception/threads.py; restored afterwards; None = leave both as they are). Two where the machine
     # has them: the scan is most of a lite frame and splits well over two cores, and with idle OpenMP
-    # workers sleeping two threads are faster than one. The closed loop asks for 1 (scenarios/trackers.py):
+    # workers sleeping two threads are faster than one. The closed loop asks for 1 (perception/backends/image.py):
     # there the estimator, MPC, simulator and drives share the cores with the tracker.
     threads: Optional[int] = Field(default_factory=lambda: min(2, os.cpu_count() or 1), ge=1)
     # A frame is "low" below this CALIBRATED confidence: the estimated probability that the tip is within
@@ -183,7 +183,7 @@ class Tracker:
         self.model = model.to(self.device).eval()
         self.model_config = model.config
         self.calibration = calibration or IDENTITY
-        self.name = f"mambaxctrack-{model.config.name}"      # TipTracker protocol (perception/types.py)
+        self.name = f"mambaxctrack-{model.config.name}"      # TipTracker protocol (needle/types.py)
         self.queue = MotionQueue(model.config.motion_length, model.config.motion)
         self._template_state = None
         self._warm = not self.config.warm_up

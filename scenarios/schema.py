@@ -5,7 +5,7 @@ controller settings, the clock, the drives and their transport, the image source
 Every table is optional except what differs from the defaults; unknown keys are errors that name the
 file and the key. `[control]` is the control layer's own ControlConfig; while `control_defaults` is
 true the runner fills in what the bench and `[insertion]` define (needle entry/direction calibration,
-target point, insertion speed, cycle times: scenarios/control_setup.py RUNNER_FILLS), and a scenario that
+target point, insertion speed, cycle times: scenarios/run/control_setup.py RUNNER_FILLS), and a scenario that
 sets one of those under `[control]` is refused rather than silently overwritten. Injections must
 start inside the run. `needle run --check` validates a scenario (and its reachability) without running.
 """
@@ -18,10 +18,10 @@ from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from needle.config import StrictModel, load_toml, loads_toml, validate
 from needle.control.config import INSERTION_SPEED_MAX, INSERTION_SPEED_MIN, ControlConfig
-from needle.control.simulated_tracker import SimulatedTrackerConfig
+from needle.drivers.sim.simulated_tracker import SimulatedTrackerConfig
 from needle.drivers.can.config import AxisDriveSection, default_node_id
 from needle.drivers.sim.world import WorldConfig
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.drivers.igtl.server import IgtlServerConfig
 from needle.drivers.us_source.config import SourceConfig
 
@@ -53,7 +53,7 @@ class InsertionConfig(StrictModel):
 
 
 class CalibrationSection(StrictModel):
-    """How the controller gets the needle's calibration (scenarios/bench_calibration.py): the stage's
+    """How the controller gets the needle's calibration (scenarios/run/bench_calibration.py): the stage's
     registration with errors of the stated sizes, refined by a short tracked calibration insertion."""
 
     method: Literal["insertion", "registration"] = Field(

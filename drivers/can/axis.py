@@ -20,7 +20,7 @@ from needle.drivers.can import cia402 as ds
 from needle.drivers.can import pdo_layout
 from needle.drivers.can.config import DEFAULT_EDS, AxisConfig, StageBusConfig
 from needle.drivers.can.errors import DriveError, MotionRefused
-from needle.drivers.types import AxisStatus, EncoderSample
+from needle.types import AxisStatus, EncoderSample
 
 FROZEN_ENCODER_CYCLES = 5   # identical position counts this many cycles while the setpoint is away
 

@@ -12,7 +12,7 @@ from typing import Literal, Optional
 from pydantic import Field, field_validator, model_validator
 
 from needle.config import StrictModel
-from needle.drivers.types import AXES
+from needle.types import AXES
 
 DEFAULT_EDS = Path(__file__).resolve().parent.parent / "mock" / "cia402_drive.eds"
 UDP_MULTICAST_PORT = 43113      # python-can's default udp_multicast port

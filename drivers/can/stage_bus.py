@@ -29,9 +29,9 @@ from needle.drivers.can.axis import Cia402Axis
 from needle.drivers.can.clock import WallClock, is_simulated
 from needle.drivers.can.config import StageBusConfig
 from needle.drivers.can.errors import DriveError, MotionRefused
-from needle.drivers.can.frame_screen import SDO_REQUEST_BASE, FrameScreen
+from needle.drivers.can.message_screen import SDO_REQUEST_BASE, FrameScreen
 from needle.drivers.can.watchdog import HeartbeatWatchdog
-from needle.drivers.types import EncoderSample
+from needle.types import EncoderSample
 from needle.events import Event, Fault, Severity
 
 REACTION = "quick stop of every axis"

@@ -9,7 +9,7 @@ import numpy as np
 import pyigtl
 
 from needle.drivers.igtl.server import BoundIgtlServer, image_message
-from needle.drivers.types import Frame
+from needle.types import Frame
 
 
 class PlusLikeServer:

@@ -39,7 +39,7 @@ from needle.drivers.sim.media import MediumParams, preset
 from needle.drivers.sim.scan import ProbeGeometry, ScanGeometry
 from needle.drivers.sim.structures import Structures
 from needle.drivers.sim.world import Scene, beam_profile
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.geometry import ImageGeometry
 
 _LN10 = math.log(10.0)

@@ -26,8 +26,8 @@ from needle.drivers.sim.imaging import Imaging, ImagingRanges, draw_imaging
 from needle.drivers.sim.media import MediumParams, draw_medium, preset
 from needle.drivers.sim.script import InsertionProgram, ScriptedInsertion
 from needle.drivers.sim.world import Case, ImageConfig, Medium, World, WorldConfig, needle_direction
+from needle.types import PROBE_AXES
 
-PROBE_AXES = ("probe_x", "probe_y", "probe_z")
 
 
 class SequenceSetup(StrictModel):

@@ -31,7 +31,7 @@ from needle.config import StrictModel
 from needle.drivers.sim.axis import AxisLimits, StageAxis
 from needle.drivers.sim.scan import ProbeGeometry, ScanGeometry
 from needle.drivers.sim.structures import Structures
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.geometry import ImageGeometry, ProbePose, box_around
 
 Medium = Literal["phantom", "tissue"]

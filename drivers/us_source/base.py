@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Iterator, Optional, Protocol, runtime_checkable
 
-from needle.drivers.types import Frame
+from needle.types import Frame
 
 
 @runtime_checkable

@@ -33,7 +33,7 @@ from pydantic import Field, model_validator
 from needle.config import StrictModel
 from needle.drivers.can.clock import WallClock
 from needle.drivers.igtl.receiver import IgtlReceiver, Received
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.drivers.us_source.base import SourceBase
 from needle.events import Event, Severity
 from needle.geometry import ImageGeometry, ProbePose

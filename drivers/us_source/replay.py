@@ -15,7 +15,7 @@ from typing import Literal, Optional
 import cv2
 import numpy as np
 
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.drivers.us_source.base import SourceBase
 from needle.errors import DataError
 from needle.geometry import DEFAULT_DEPTH_M, DEFAULT_HEIGHT_PX, DEFAULT_WIDTH_M, DEFAULT_WIDTH_PX, ImageGeometry

@@ -6,7 +6,7 @@ from typing import Optional
 
 from needle.drivers.sim.media import preset
 from needle.drivers.sim.render import Renderer
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.drivers.us_source.base import SourceBase
 
 

@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from needle.scenarios.replay import replay
+    from needle.scenarios.analysis.replay import replay
 
     result = replay(args.run_dir)
     summary = result.summary()

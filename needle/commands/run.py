@@ -95,7 +95,7 @@ def result_line(name: str, m: dict, out: Path) -> str:
 
 def stop_line(stop, out: Path) -> str:
     """What a stop signal left behind (the runner has quick-stopped and written what it could)."""
-    from needle.scenarios.recorder import METRICS
+    from needle.scenarios.record.recorder import METRICS
 
     metrics = out / METRICS
     if not metrics.is_file():
@@ -109,10 +109,10 @@ def stop_line(stop, out: Path) -> str:
 
 def main(args: argparse.Namespace) -> int:
     from needle.scenarios.schema import load_scenario
-    from needle.scenarios.stop_signals import StopSignal, stop_on_signals
+    from needle.scenarios.run.stop_signals import StopSignal, stop_on_signals
 
     if args.suite:
-        from needle.scenarios.suite import check_suite, run_suite
+        from needle.scenarios.run.suite import check_suite, run_suite
         if args.check:
             return check_suite(args.suite, json_output=args.json)
         try:
@@ -123,14 +123,14 @@ def main(args: argparse.Namespace) -> int:
                              "the later runs were not started\n")
             return 128 + stop.signum
     scenario = apply_overrides(load_scenario(args.scenario), args)
-    from needle.scenarios.runner import check_scenario, run_scenario
+    from needle.scenarios.run.runner import check_scenario, run_scenario
 
     checked = check_scenario(scenario)          # before any folder is made
     if args.check:
         line = checked.summary()
         emit_json({"scenario": scenario.name, "ok": True, "summary": line}) if args.json else print(line)
         return 0
-    from needle.scenarios.run_folder import new_run_folder
+    from needle.scenarios.record.run_folder import new_run_folder
 
     refuse_busy_bus(scenario)                   # a second run on the same CAN port, before any folder
     # --out as given; by default a fresh folder named after the scenario, claimed by this run alone

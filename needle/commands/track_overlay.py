@@ -1,4 +1,4 @@
-"""The overlay video of `needle track`: the closed-loop run's overlay writer (scenarios/overlay.py),
+"""The overlay video of `needle track`: the closed-loop run's overlay writer (scenarios/record/overlay.py),
 drawing one tracker's view of a sequence instead of the loop's."""
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import cv2
 
-from needle.scenarios.overlay import GREEN, MAGENTA, RED, WHITE, YELLOW, OverlayVideo
+from needle.scenarios.record.overlay import GREEN, MAGENTA, RED, WHITE, YELLOW, OverlayVideo
 
 STATUS_COLOURS = {"init": GREEN, "tracking": YELLOW, "redetected": (255, 255, 0), "low": (0, 140, 255),
                   "coasting": MAGENTA, "lost": RED}   # BGR

@@ -11,7 +11,7 @@ import time
 import cv2
 import numpy as np
 
-from needle.perception.types import TipObservation
+from needle.types import TipObservation
 
 
 class NCCTracker:

@@ -9,14 +9,13 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from needle.drivers.types import Frame
+from needle.types import Frame, TipTracker
 from needle.geometry import ImageGeometry
 from needle.perception.datasets.got10k import Sequence
 from needle.perception.calibration import CORRECT_WITHIN_MM
 from needle.perception.evaluation.grouping import Grouping, resolve_groups
 from needle.perception.evaluation.reliability import Reliability, reliability_of
 from needle.perception.evaluation.metrics import Scores, mean_scores, score
-from needle.perception.types import TipTracker
 
 TrackerFactory = Callable[[], TipTracker]
 INIT_STATUS = "init"

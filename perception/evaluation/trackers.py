@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Callable
 
 from needle.errors import UserError
-from needle.perception.types import TipTracker
+from needle.types import TipTracker
 
 
 @dataclass(frozen=True)

@@ -7,12 +7,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needle.drivers.sim.axis import AxisLimits, StageAxis
-from needle.drivers.types import EncoderSample
+from needle.types import AXES, EncoderSample
 
 from needle.control.config import ControlConfig
-from needle.control.model import ImagingModel, NeedleModel
+from needle.control.kinematics import ImagingModel, NeedleModel
 
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 
 
 @dataclass

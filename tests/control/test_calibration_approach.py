@@ -6,7 +6,7 @@ import pytest
 from needle.control.config import ControlConfig, SupervisorConfig
 from needle.control.controller import ControlLoop
 from needle.control.supervisor import Intent, Mode
-from needle.control.types import StateEstimate, TrackingStatus
+from needle.types import StateEstimate, TrackingStatus
 
 
 def _loop(**supervisor) -> ControlLoop:

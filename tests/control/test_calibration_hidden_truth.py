@@ -11,10 +11,10 @@ import pytest
 import needle.control
 import needle.scenarios
 from needle.control.calibration import NeedleCalibration
-from needle.control.model import ImagingModel
+from needle.control.kinematics import ImagingModel
 from needle.drivers.sim.world import World
-from needle.scenarios.bench_calibration import needle_calibration
-from needle.scenarios.control_setup import BenchKnowledge, control_config_for
+from needle.scenarios.run.bench_calibration import needle_calibration
+from needle.scenarios.run.control_setup import BenchKnowledge, control_config_for
 from needle.scenarios.schema import load_scenario
 
 CONTROL = Path(needle.control.__file__).resolve().parent

@@ -6,12 +6,11 @@ import pytest
 
 from needle.events import Event
 from needle.geometry import ImageGeometry, box_around
-from needle.perception.types import TipObservation
+from needle.types import TipObservation, TrackingStatus
 
 from needle.control.config import ControlConfig
 from needle.control.estimator import Outcome, TipEstimator
-from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
-from needle.control.types import TrackingStatus
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
 
 DT = 0.004
 FRAME_EVERY = 8  # 32 ms frames

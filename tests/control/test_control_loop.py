@@ -6,14 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needle.perception.types import TipObservation
+from needle.types import StageCommand, TipObservation
 
 from needle.control.config import ControlConfig, SupervisorConfig, TrajectoryConfig
 from needle.control.controller import ControlLoop
 from needle.control.mpc import AXES, MPCResult, NeedleProbeMPC
-from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
 from needle.control.supervisor import MOVING_AXES, Mode, Trigger
-from needle.control.types import StageCommand
 
 CYCLE = 1.0 / 240.0
 PLAN_EVERY = 8  # 30 Hz frames and MPC steps

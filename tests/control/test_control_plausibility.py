@@ -13,13 +13,12 @@ import pytest
 
 from needle.errors import ConfigError
 from needle.geometry import ImageGeometry, box_around
-from needle.perception.types import TipObservation
+from needle.types import AXES, TipObservation, TrackingStatus
 
 from needle.control.config import ControlConfig, NeedleKinematics, SupervisorConfig
 from needle.control.estimator import Outcome, TipEstimator
 from needle.control.plausibility import TipRegion, out_of_plane
 from needle.control.reachability import Workspace, check_reachable
-from needle.control.types import TrackingStatus
 
 CFG = ControlConfig()
 FRAME = 1.0 / 30.0
@@ -193,9 +192,8 @@ def test_reachability_of_targets_and_tips():
 # ------------------------------------------------------------------ the supervisor's budget and named stops
 from needle.control.safety import SafetyMonitor  # noqa: E402
 from needle.control.supervisor import Mode, StageState, Supervisor  # noqa: E402
-from needle.control.types import StageCommand, StateEstimate  # noqa: E402
+from needle.types import StageCommand, StateEstimate  # noqa: E402
 
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 
 
 def stages(needle, velocity=0.0, probe_y=0.0):

@@ -12,7 +12,7 @@ from needle.control.config import ControlConfig
 from needle.control.safety import AXES, InputTimes, SafetyMonitor
 from needle.control.supervisor import Mode
 from needle.control.trajectory import TrajectoryGenerator
-from needle.control.types import StageCommand, StateEstimate, TrackingStatus
+from needle.types import StageCommand, StateEstimate, TrackingStatus
 
 CFG = ControlConfig()
 DT = CFG.trajectory.cycle

@@ -9,10 +9,9 @@ from needle.events import Fault
 from needle.control.config import ControlConfig, SupervisorConfig
 from needle.control.supervisor import (MOTION_MODES, TABLE, TRANSITIONS, Mode, StageState, Supervisor,
                                        Trigger)
-from needle.control.types import StateEstimate, TrackingStatus
+from needle.types import AXES, StateEstimate, TrackingStatus
 
 CFG = ControlConfig()
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 
 
 def stages(needle=0.0, probe=None, velocity=None, homed=True):

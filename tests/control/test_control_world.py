@@ -7,12 +7,12 @@ import pytest
 
 world_module = pytest.importorskip("needle.drivers.sim.world")
 
-from needle.perception.types import TipObservation  # noqa: E402
+from needle.types import TipObservation  # noqa: E402
 
 from needle.control.config import (AxisLimit, ControlConfig, NeedleKinematics, ProbeKinematics,  # noqa: E402
                                    StageLimits, SupervisorConfig, TrajectoryConfig)
 from needle.control.controller import ControlLoop  # noqa: E402
-from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig  # noqa: E402
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig  # noqa: E402
 from needle.control.supervisor import Mode, Trigger  # noqa: E402
 
 CYCLE = 1.0 / 240.0

@@ -5,19 +5,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from needle.perception.types import TipObservation
+from needle.types import AXES, StateEstimate, TipObservation, TrackingStatus
 
 from needle.control.config import ControlConfig
 from needle.control.elevation import ElevationConfig, dither
 from needle.control.estimator import TipEstimator
-from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
 from needle.control.supervisor import Mode, StageState, Supervisor
-from needle.control.types import StateEstimate, TrackingStatus
 
 DT = 0.004
 FRAME_EVERY = 8
 ECHO = SimulatedTrackerConfig(echo_peak=200.0)
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 
 
 def follow_estimate(Plant, seconds, tracker, speed=0.002, entry_error=(0.0, 0.0, 0.0), elevation_drift=0.0):

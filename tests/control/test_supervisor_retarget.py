@@ -6,9 +6,8 @@ import numpy as np
 
 from needle.control.config import ControlConfig
 from needle.control.supervisor import Mode, StageState, Supervisor
-from needle.control.types import StateEstimate, TrackingStatus
+from needle.types import AXES, StateEstimate, TrackingStatus
 
-AXES = ("needle", "probe_x", "probe_y", "probe_z")
 
 
 def config(rule):

@@ -8,7 +8,7 @@ import pytest
 
 from needle.control.config import ControlConfig
 from needle.control.estimator import Outcome, TipEstimator
-from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
 from needle.control.tissue_motion import TissueMotion
 
 PERIOD, AMPLITUDE = 4.0, 2e-3

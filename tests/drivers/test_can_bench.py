@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from needle.drivers import bench
+from needle.drivers.can import benchmark as bench
 from needle.drivers.mock import MockFault
 
 

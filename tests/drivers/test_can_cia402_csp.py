@@ -10,7 +10,7 @@ from needle.drivers.can import DriveError, MotionRefused, StageBusConfig
 from needle.drivers.can import cia402 as ds
 from needle.drivers.can.config import default_axes
 from needle.drivers.mock.drive import SERVO_PERIOD
-from needle.drivers.types import AXES, AxisStatus
+from needle.types import AXES, AxisStatus
 from needle.errors import ConfigError
 
 V = 0.01   # m/s

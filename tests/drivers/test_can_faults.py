@@ -7,7 +7,7 @@ import pytest
 from needle.drivers.can import MotionRefused, WallClock
 from needle.drivers.can import cia402 as ds
 from needle.drivers.mock import MockFault
-from needle.drivers.types import AXES, AxisStatus
+from needle.types import AXES, AxisStatus
 from needle.events import Fault
 
 V = 0.01

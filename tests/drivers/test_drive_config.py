@@ -14,7 +14,7 @@ from needle.drivers.can import pdo_layout
 from needle.drivers.can.errors import DriveError
 from needle.errors import ConfigError
 from needle.scenarios.schema import Scenario
-from needle.scenarios.stages import stage_bus_config
+from needle.drivers.stages.canopen import stage_bus_config
 
 E35 = Path(__file__).parent / "peers" / "e35.eds"
 

@@ -9,7 +9,7 @@ import pyigtl
 import pytest
 
 from needle.drivers.igtl import IgtlServerConfig, PlusLikeServer, TipPublisher
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.drivers.us_source import IgtlSourceConfig, OpenIGTLinkSource
 from needle.geometry import ImageGeometry, ProbePose
 

@@ -15,7 +15,7 @@ import pytest
 
 from needle.cli import main
 from needle.control.supervisor import Mode
-from needle.control.types import TrackingStatus
+from needle.types import TrackingStatus
 from needle.drivers.igtl import IgtlServerConfig, PlusLikeServer, TipPublisher
 from needle.drivers.igtl.latest_server import LatestMessageServer
 from needle.drivers.igtl.receiver import HEADER

@@ -20,8 +20,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from needle.scenarios import runner as runner_module
-from needle.scenarios.runner import ClosedLoopRun
+from needle.scenarios.run import runner as runner_module
+from needle.scenarios.run.runner import ClosedLoopRun
 from needle.scenarios.schema import load_scenario
 
 

@@ -13,9 +13,9 @@ from needle.config import loads_toml
 from needle.drivers.can import StageBus, WallClock
 from needle.drivers.can import cia402 as ds
 from needle.drivers.can.errors import DriveError, MotionRefused
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.scenarios.schema import Scenario
-from needle.scenarios.stages import stage_bus_config
+from needle.drivers.stages.canopen import stage_bus_config
 
 
 def _load_peer():
@@ -192,7 +192,7 @@ def test_master_refuses_a_drive_that_is_not_cia402(e35):
 
 def test_the_world_follows_drives_that_are_not_mocks(channel):
     from needle.drivers.sim.world import World
-    from needle.scenarios.stages import CanStages
+    from needle.drivers.stages.canopen import CanStages
 
     rack = E35Rack(list(NODES.values()), start_counts=[int(0.02 * CPM), 0, 0, 0], interface="virtual",
                    channel=channel).start()

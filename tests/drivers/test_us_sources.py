@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from needle.drivers.ground_truth import ReplayGroundTruth, SimulatedGroundTruth
+from needle.drivers.sim.ground_truth import ReplayGroundTruth, SimulatedGroundTruth
 from needle.config import loads_toml
 from needle.drivers.us_source import ImageSource, ReplaySource, SimulatedScanner, SourceConfig, open_source
 from needle.errors import ConfigError, DataError

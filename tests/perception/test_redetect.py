@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from needle.perception import redetect
-from needle.perception.types import NeedleAxis
+from needle.types import NeedleAxis
 
 # The shaft test: the tracker is moved this far back along the shaft (to ~30 px from the image's left
 # edge; its search region is 80 px wide) and must be on the tip again (within 1 mm) by this many

@@ -8,13 +8,12 @@ import pytest
 import torch
 
 from needle.cli import main as cli_main
-from needle.drivers.types import Frame
+from needle.types import Frame, TipObservation
 from needle.errors import DataError, UserError
 from needle.geometry import ImageGeometry
 from needle.perception.checkpoint import load_model, read_checkpoint, save_checkpoint
 from needle.perception.model import MotionQueue, build_model, descriptor_from_boxes, preset
 from needle.perception.tracker import Tracker, TrackerConfig, crop
-from needle.perception.types import TipObservation
 
 TINY = dict(search_size=64, template_size=32, dim=8, heads=1, state=4, motion_length=6, motion_token_stride=2,
             head_channels=8, lite_widths=(4, 8, 8))
@@ -201,7 +200,7 @@ def test_track_command_errors_are_one_line(tmp_path, capsys):
 
 def test_bench_tracker_reports_the_figures(monkeypatch):
     import argparse
-    from needle.perception import bench
+    from needle.perception import benchmark as bench
     monkeypatch.setattr(bench, "PAPER_SCAN", dict(rows=2, groups=2, channels=8, length=30, state=4))
     args = argparse.Namespace(quick=True, preset="lite", frames=3, train_batch=2, seed=0, threads=2)
     figures = bench.run(args)
@@ -228,7 +227,7 @@ def test_crop_box_conversions_are_inverse_and_match_the_crop():
 
 
 def test_tracker_satisfies_the_tip_tracker_protocol():
-    from needle.perception.types import TipTracker
+    from needle.types import TipTracker
     tracker = Tracker(tiny_model())
     assert isinstance(tracker.name, str) and tracker.name.startswith("mambaxctrack")
     assert callable(tracker.init) and callable(tracker.track)

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from needle.config import loads_toml
-from needle.scenarios.runlog import LOG_NAME, read_run_log
-from needle.scenarios.runner import ClosedLoopRun
+from needle.scenarios.record.runlog import LOG_NAME, read_run_log
+from needle.scenarios.run.runner import ClosedLoopRun
 from needle.scenarios.schema import Scenario
 
 T_FAULT = 4.4999       # s: the insertion runs from about 3.5 s; just before a frame, so detection times are not rounded up to it

@@ -20,10 +20,10 @@ from hypothesis import strategies as st
 
 from needle.cli import main as cli_main
 from needle.config import loads_toml
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.errors import ConfigError, DataError, UserError
 from needle.geometry import ImageGeometry
-from needle.scenarios.frame_check import FrameCheck
+from needle.scenarios.run.frame_check import FrameCheck
 from needle.scenarios.schema import Scenario, load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -93,7 +93,7 @@ def test_missing_scenario_file_and_missing_checkpoint(tmp_path, capsys):
 def test_injection_kinds_are_checked_before_the_run(tmp_path):
     text = BASE.format(name="x", tracker="simulated", duration=2.0, transport="direct", extra="", kind="heartbeat_loss",
                        t=1.0, length=0.0, axis="needle")
-    from needle.scenarios.runner import ClosedLoopRun
+    from needle.scenarios.run.runner import ClosedLoopRun
     with pytest.raises(ConfigError, match='heartbeat_loss need drives.transport = "canopen"'):
         ClosedLoopRun(loads_toml(text, Scenario, source="x.toml"), tmp_path / "run")
     with pytest.raises(ConfigError, match="injections.0.kind"):

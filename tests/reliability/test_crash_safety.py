@@ -13,8 +13,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from matrix import BASE  # noqa: E402
 
-from needle.scenarios.replay import replay
-from needle.scenarios.runlog import LOG_NAME, read_run_log
+from needle.scenarios.analysis.replay import replay
+from needle.scenarios.record.runlog import LOG_NAME, read_run_log
 
 SCENARIO = BASE.split("[[injections]]")[0].format(name="crash", tracker="simulated", duration=60.0,
                                                    transport="direct", extra="")

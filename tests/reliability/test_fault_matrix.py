@@ -16,7 +16,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from matrix import REST_SPEED, ROWS, T_FAULT, log_records, run_row  # noqa: E402
 
-from needle.scenarios.replay import replay
+from needle.scenarios.analysis.replay import replay
 
 MAX_STOPPING = 1e-3    # m: a sanity bound (2 mm/s braked at 0.2 m/s^2 travels ~0.01 mm plus the reaction)
 BUDGET = 1e-3          # m: supervisor.blind_advance (the default)

@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 
 from needle.cli import main
-from needle.scenarios import runlog
-from needle.scenarios.replay import replay
-from needle.scenarios.runlog import LOG_NAME, read_run_log
+from needle.scenarios.record import runlog
+from needle.scenarios.analysis.replay import replay
+from needle.scenarios.record.runlog import LOG_NAME, read_run_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from matrix import BASE  # noqa: E402

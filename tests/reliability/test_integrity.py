@@ -343,13 +343,13 @@ def _copy_run(run: Path, to: Path) -> Path:
 
 
 def test_replay_of_an_intact_log_reproduces(logged_run):
-    from needle.scenarios.replay import replay
+    from needle.scenarios.analysis.replay import replay
     result = replay(logged_run)
     assert result.plans > 10 and not result.truncated
 
 
 def test_replay_with_nothing_to_check_fails_and_says_so(logged_run, tmp_path, capsys):
-    from needle.scenarios.runlog import LOG_NAME, RunLog
+    from needle.scenarios.record.runlog import LOG_NAME, RunLog
     run = _copy_run(logged_run, tmp_path / "empty")
     (run / LOG_NAME).unlink()
     with RunLog(run / LOG_NAME, metadata={"scenario": "empty"}) as log:
@@ -360,7 +360,7 @@ def test_replay_with_nothing_to_check_fails_and_says_so(logged_run, tmp_path, ca
 
 
 def test_replay_of_a_damaged_log_says_damaged_not_crashed(logged_run, tmp_path, capsys):
-    from needle.scenarios.runlog import LOG_NAME
+    from needle.scenarios.record.runlog import LOG_NAME
     run = _copy_run(logged_run, tmp_path / "damaged")
     data = bytearray((run / LOG_NAME).read_bytes())
     middle = len(data) // 2
@@ -381,7 +381,7 @@ def test_replay_of_a_broken_scenario_json_is_one_line(logged_run, tmp_path, caps
 
 BOMB_PROBE = """
 import json, resource, sys
-from needle.scenarios.runlog import read_run_log
+from needle.scenarios.record.runlog import read_run_log
 error = None
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 try:
@@ -407,7 +407,7 @@ def _zstd_of_zeros(megabytes: int, declare_size: bool) -> bytes:
 def test_a_decompression_bomb_in_a_log_is_refused_with_bounded_memory(logged_run, tmp_path, claimed):
     from mcap.data_stream import RecordBuilder
     from mcap.records import Chunk
-    from needle.scenarios.runlog import LOG_NAME
+    from needle.scenarios.record.runlog import LOG_NAME
 
     megabytes = 768
     bomb = _zstd_of_zeros(megabytes, declare_size=True)

@@ -13,7 +13,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from needle.errors import ConfigError, UserError
-from needle.scenarios.replay import replay
+from needle.scenarios.analysis.replay import replay
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from matrix import BASE  # noqa: E402
@@ -24,7 +24,7 @@ SCENARIO = BASE.split("[[injections]]")[0].format(name="{name}", tracker="simula
 
 
 def folder_name(name: str) -> str:
-    from needle.scenarios.run_folder import folder_name as safe_name
+    from needle.scenarios.record.run_folder import folder_name as safe_name
     return safe_name(name)
 
 
@@ -83,8 +83,8 @@ def test_two_runs_into_the_same_out_one_is_refused_and_the_other_intact(tmp_path
 
 
 def test_default_folders_made_in_the_same_second_differ(tmp_path, monkeypatch):
-    from needle.scenarios import run_folder
-    from needle.scenarios.run_folder import new_run_folder
+    from needle.scenarios.record import run_folder
+    from needle.scenarios.record.run_folder import new_run_folder
 
     monkeypatch.setattr(run_folder.time, "strftime", lambda fmt: "20261218-120000")
     first, second = new_run_folder(tmp_path, "default"), new_run_folder(tmp_path, "default")
@@ -94,8 +94,8 @@ def test_default_folders_made_in_the_same_second_differ(tmp_path, monkeypatch):
 
 def test_a_second_recorder_in_a_claimed_folder_is_refused_and_writes_nothing(tmp_path):
     from needle.drivers.sim.world import World
-    from needle.scenarios.recorder import RunRecorder
-    from needle.scenarios.runner import check_scenario
+    from needle.scenarios.record.recorder import RunRecorder
+    from needle.scenarios.run.runner import check_scenario
     from needle.scenarios.schema import load_scenario
 
     scenario = load_scenario(_scenario(tmp_path))
@@ -147,9 +147,9 @@ name = "/etc/absolute"
 
 
 def test_suite_run_names_stay_inside_the_suite_folder(tmp_path, monkeypatch):
-    from needle.scenarios import runner
-    from needle.scenarios.runner import RunResult
-    from needle.scenarios.suite import run_suite
+    from needle.scenarios.run import runner
+    from needle.scenarios.run.runner import RunResult
+    from needle.scenarios.run.suite import run_suite
 
     (tmp_path / "base.toml").write_text(SCENARIO.replace('name = "{name}"', 'name = "base"'))
     suite = tmp_path / "escape.toml"
@@ -170,7 +170,7 @@ def test_suite_run_names_stay_inside_the_suite_folder(tmp_path, monkeypatch):
 
 
 def test_suite_runs_that_would_share_a_folder_are_refused_at_check(tmp_path):
-    from needle.scenarios.suite import checked
+    from needle.scenarios.run.suite import checked
 
     (tmp_path / "base.toml").write_text(SCENARIO.replace('name = "{name}"', 'name = "base"'))
     suite = tmp_path / "dup.toml"

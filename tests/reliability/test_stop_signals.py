@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from needle.scenarios.runlog import LOG_NAME, read_run_log
+from needle.scenarios.record.runlog import LOG_NAME, read_run_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from matrix import BASE  # noqa: E402
@@ -160,7 +160,7 @@ def test_sigterm_stops_a_suite_after_its_current_run(tmp_path):
 def test_a_signal_in_the_control_loop_waits_for_the_next_drive_cycle():
     """Inside `deferred` the handler only marks the stop: the loop raises it at its next safe point,
     never in the middle of a log record or a CAN exchange."""
-    from needle.scenarios.stop_signals import StopSignal, deferred, raise_if_stopped, stop_on_signals
+    from needle.scenarios.run.stop_signals import StopSignal, deferred, raise_if_stopped, stop_on_signals
 
     with stop_on_signals():
         with deferred():
@@ -175,9 +175,9 @@ def test_a_signal_in_the_control_loop_waits_for_the_next_drive_cycle():
 def test_a_signal_while_a_suite_run_writes_its_end_stops_the_suite(tmp_path, monkeypatch):
     """The first signal, landing while a run is closing (its end record, metrics, report), is not lost:
     the suite starts no further run. (It once was: the suite ran on and exited 1.)"""
-    import needle.scenarios.runner as runner
-    from needle.scenarios.stop_signals import StopSignal, stop_on_signals, uninterrupted
-    from needle.scenarios.suite import run_suite
+    import needle.scenarios.run.runner as runner
+    from needle.scenarios.run.stop_signals import StopSignal, stop_on_signals, uninterrupted
+    from needle.scenarios.run.suite import run_suite
 
     suite = _two_run_suite(tmp_path)
     started = []

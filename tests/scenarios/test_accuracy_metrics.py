@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from needle.drivers.sim.world import World, WorldConfig, visibility_edge, visibility_weight
-from needle.scenarios.metrics import elevation_after_reacquisition, hold_targeting, overshoot, tracking_losses
-from needle.scenarios.suite import table
+from needle.scenarios.analysis.metrics import elevation_after_reacquisition, hold_targeting, overshoot, tracking_losses
+from needle.scenarios.run.suite import table
 
 
 def test_visibility_edge_is_where_the_renderers_tip_stops_counting_as_visible():

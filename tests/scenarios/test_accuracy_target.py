@@ -1,10 +1,10 @@
 """The target is a point of the tissue: tracked in the images, it moves with the tissue motion."""
 import numpy as np
 
-from needle.control.model import ImagingModel
+from needle.control.kinematics import ImagingModel
 from needle.drivers.sim.world import World, WorldConfig
 from needle.drivers.us_source.simulated import SimulatedScanner
-from needle.scenarios.target_tracking import TissueTarget
+from needle.scenarios.run.target_tracking import TissueTarget
 
 
 def test_tracked_target_follows_the_tissue_motion_in_the_plane():
@@ -34,7 +34,7 @@ def test_tracked_target_stays_put_while_the_needle_arrives_and_its_shadow_falls_
 
     from needle.config import validate
     from needle.scenarios.schema import DEFAULT_SCENARIO, Scenario
-    from needle.scenarios.target_tracking import patch_offsets
+    from needle.scenarios.run.target_tracking import patch_offsets
 
     scenario = validate(Scenario, tomllib.loads(DEFAULT_SCENARIO.read_text()), source="default")
     world = World(scenario.world, seed=0)

@@ -12,9 +12,9 @@ import pytest
 from needle.cli import main
 from needle.control.config import INSERTION_SPEED_MAX, INSERTION_SPEED_MIN, SupervisorConfig
 from needle.errors import ConfigError
-from needle.scenarios.runner import check_scenario, run_scenario
+from needle.scenarios.run.runner import check_scenario, run_scenario
 from needle.scenarios.schema import SCENARIO_DIR, InsertionConfig, load_scenario
-from needle.scenarios.suite import SUITE_DIR, expand
+from needle.scenarios.run.suite import SUITE_DIR, expand
 
 SHIPPED_SCENARIOS = sorted(SCENARIO_DIR.glob("*.toml"))
 SHIPPED_SUITES = sorted(p.stem for p in SUITE_DIR.glob("*.toml"))

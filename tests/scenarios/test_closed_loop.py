@@ -5,8 +5,8 @@ import pytest
 
 from needle.cli import main
 from needle.errors import ConfigError
-from needle.scenarios.replay import replay
-from needle.scenarios.runlog import read_run_log
+from needle.scenarios.analysis.replay import replay
+from needle.scenarios.record.runlog import read_run_log
 from needle.scenarios.schema import load_scenario
 
 SHORT = """

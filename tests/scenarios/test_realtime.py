@@ -11,11 +11,10 @@ import pytest
 
 from needle.cli import main
 from needle.drivers.can import WallClock
-from needle.drivers.types import Frame
+from needle.types import Frame, TipObservation
 from needle.errors import ConfigError, UserError
 from needle.geometry import ImageGeometry
-from needle.perception.types import TipObservation
-from needle.scenarios.background_tracker import BackgroundTracker, TrackerProcess
+from needle.perception.backends.background import BackgroundTracker, TrackerProcess
 from needle.scenarios.schema import TrackerSection, load_scenario
 
 
@@ -157,7 +156,7 @@ def test_timer_bench_reports_each_rate(capsys):
 def test_timer_bench_measures_the_lateness_of_each_wake_up(monkeypatch):
     """On a fake clock whose sleeps overshoot by known amounts (1 ms, and 50 ms once): the figures are
     those amounts, and the one wake-up later than a period is counted."""
-    from needle.scenarios import bench
+    from needle.scenarios.run import timer_benchmark as bench
 
     clock = {"now": 100.0, "sleeps": 0}
 
@@ -175,7 +174,7 @@ def test_timer_bench_measures_the_lateness_of_each_wake_up(monkeypatch):
 
 
 def test_a_tracker_process_that_dies_stops_the_run_with_a_fault(tmp_path):
-    from needle.scenarios.runner import ClosedLoopRun
+    from needle.scenarios.run.runner import ClosedLoopRun
 
     scenario = load_scenario(None).model_copy(deep=True)
     # only what the default scenario sets, so that nothing the runner fills reads as set by the user

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from needle.errors import DataError, UserError
-from needle.scenarios.runlog import LogStorageError, RunLog, read_run_log
+from needle.scenarios.record.runlog import LogStorageError, RunLog, read_run_log
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ def test_sigkill_leaves_everything_flushed_readable(tmp_path):
     path = tmp_path / "log.mcap"
     script = textwrap.dedent(f"""
         import sys, time
-        from needle.scenarios.runlog import RunLog
+        from needle.scenarios.record.runlog import RunLog
         log = RunLog({str(path)!r})
         i = 0
         while True:

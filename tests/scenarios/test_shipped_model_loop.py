@@ -4,7 +4,7 @@ video. It guards what `make run` shows: the target reached, the along-path error
 detected and the tip re-acquired (confirmed), no limit violation."""
 from needle.config import loads_toml
 from needle.perception.shipped import DEFAULT_MODEL
-from needle.scenarios.runner import run_scenario
+from needle.scenarios.run.runner import run_scenario
 from needle.scenarios.schema import Scenario
 
 SHORT = """

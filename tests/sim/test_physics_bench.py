@@ -6,7 +6,7 @@ import pytest
 
 @pytest.mark.slow
 def test_physics_render_bench_reports_both_renderers_and_the_psf():
-    from needle.drivers.sim import bench
+    from needle.drivers.sim import benchmark as bench
 
     figures = bench.run(argparse.Namespace(renderer="physics", quick=True, frames=1, seed=0))
     runs = [key for key in figures if key != "numba_threads"]

@@ -39,7 +39,7 @@ def test_simulator_demo_refuses_a_used_folder(tmp_path, capsys):
 
 
 def test_render_bench_reports_frames_per_second():
-    from needle.drivers.sim import bench
+    from needle.drivers.sim import benchmark as bench
 
     figures = bench.run(argparse.Namespace(quick=True, frames=4, seed=0))
     for key in ("phantom/in_plane_moving", "tissue/out_of_plane"):

@@ -7,7 +7,7 @@ import pytest
 from needle.config import loads_toml
 from needle.drivers.sim.script import InsertionProgram, ScriptedInsertion
 from needle.drivers.sim.world import World, WorldConfig, beam_profile, needle_direction
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.errors import ConfigError
 
 FPS = 30.0

@@ -29,7 +29,7 @@ from needle.drivers.sim.physics.scatterers import (ELEVATION_CUT, NeedleLook, Po
 from needle.drivers.sim.physics.shadows import BeamShadows
 from needle.drivers.sim.scan import ScanGeometry
 from needle.drivers.sim.world import Scene, beam_profile
-from needle.drivers.types import Frame
+from needle.types import Frame
 from needle.geometry import ImageGeometry
 
 _ELEVATION_POWER_INTEGRAL = math.sqrt(math.pi / (4.0 * math.log(10.0)))  # int beam_profile dy / half-width

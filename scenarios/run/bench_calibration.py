@@ -14,7 +14,7 @@ import math
 
 from needle.control.calibration import (CalibrationInsertion, NeedleCalibration, Registration, fit_insertion,
                                         from_registration)
-from needle.control.model import ImagingModel
+from needle.control.kinematics import ImagingModel
 from needle.drivers.sim.script import InsertionProgram, ScriptedInsertion
 from needle.drivers.sim.world import World
 
@@ -51,7 +51,7 @@ def calibration_insertion(scenario, world: World, imaging: ImagingModel, reg: Re
     `calibration.dwell`; the probe follows the registered direction as the case asks; every frame is
     tracked by the scenario's tracker (a fresh one) and kept where its confidence passes."""
     from needle.drivers.us_source.simulated import SimulatedScanner
-    from needle.scenarios.trackers import build_tracker
+    from needle.scenarios.run.tracker_choice import build_tracker
 
     section = scenario.calibration
     twin_config = world.config.model_copy(update={"occlusions": (), "tissue_motion_amplitude": (0.0, 0.0, 0.0)})

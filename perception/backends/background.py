@@ -135,7 +135,7 @@ class TrackerProcess(_OneFrameInFlight):
 
     def __init__(self, section, clock, frame_shape: Optional[tuple[int, int]] = None):
         super().__init__(clock)
-        from needle.scenarios.trackers import image_tracker_checkpoint
+        from needle.perception.backends.image import image_tracker_checkpoint
 
         if section.kind != "ncc":
             image_tracker_checkpoint(section)        # a missing checkpoint is refused here, in one line
@@ -186,7 +186,7 @@ def _serve(conn, section, shape, images) -> None:
     An observe message without an image means: the image is in the shared buffer."""
     import traceback
 
-    from needle.scenarios.trackers import build_image_tracker
+    from needle.perception.backends.image import build_image_tracker
 
     _tracker_thread_setup(niceness=0)
     try:

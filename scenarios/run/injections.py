@@ -28,7 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from needle.drivers.types import Frame
+from needle.types import Frame
 
 WORLD_KINDS = {"tip_invisible"}
 FRAME_KINDS = {"frames_stopped", "frames_frozen", "frames_corrupt", "frames_black", "frames_wrong_size",

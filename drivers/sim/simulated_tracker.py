@@ -4,21 +4,23 @@ where `echo_peak` is set, the tip's echo contrast as an image would show it: fal
 to the tissue level at the slice edge, parabolically in grey levels (a log-compressed image of a
 Gaussian elevation beam).
 
-Used by the control tests and by comparisons that must isolate the controller from perception.
+Used by the control tests and by comparisons that must isolate the controller from perception;
+`TruthTracker` puts it in the loop behind the same calls as the image trackers
+(perception/backends/image.py), fed by the world's ground truth.
 Deterministic for a given seed.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import Field
 
 from needle.config import StrictModel
 from needle.geometry import ProbePose, box_around
-from needle.perception.types import TipObservation
-
-from needle.control.model import ImagingModel
+from needle.control.kinematics import ImagingModel
+from needle.perception.backends.image import with_echo
+from needle.types import TipObservation
 
 
 class SimulatedTrackerConfig(StrictModel):
@@ -89,3 +91,29 @@ class SimulatedTracker:
         elevation = self.imaging.plane_offsets(tip_world, pose)[1]
         r = elevation / (self.imaging.slice_thickness / 2.0)
         return max(0.0, cfg.echo_peak * (1.0 - r * r)) + noise
+
+
+class TruthTracker:
+    """SimulatedTracker driven by the world's ground truth (never by the estimate)."""
+
+    name = "simulated"
+
+    def __init__(self, config, imaging: ImagingModel, world, seed: int):
+        self.world = world
+        self.tracker = SimulatedTracker(config, imaging, seed=seed)
+
+    def init(self, frame, box) -> None:
+        pass
+
+    def observe(self, frame) -> TipObservation:
+        truth = self.world.ground_truth()
+        result = self.tracker.observe(frame.t_acquired, np.asarray(truth.tip_world), self.world.probe_pose(),
+                                      index=frame.index)
+        observation = with_echo(result.observation, frame)
+        if truth.absent and result.kind == "seen":
+            # shadowed or occluded: the image shows no tip, so the tracker finds none
+            return replace(observation, confidence=self.tracker.config.miss_confidence)
+        return observation
+
+    def recentre(self, box) -> None:
+        pass

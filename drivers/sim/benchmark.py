@@ -54,7 +54,7 @@ def _randomised(sequence, probe_kind: str):
 
 def run(args: argparse.Namespace) -> dict:
     if getattr(args, "renderer", "fast") == "physics":
-        from needle.drivers.sim.physics.bench import run as physics_run
+        from needle.drivers.sim.physics.benchmark import run as physics_run
         return physics_run(args)
     from needle.drivers.sim.render import Renderer
     from needle.drivers.sim.sequences import SequenceSetup, frames, plan

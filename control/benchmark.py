@@ -20,7 +20,7 @@ from needle.config import validate
 from needle.control.config import ControlConfig
 from needle.control.controller import ControlLoop
 from needle.control.mpc import AXES
-from needle.control.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
 from needle.control.supervisor import Mode, Trigger
 
 FRAME_PERIOD = 1.0 / 30.0

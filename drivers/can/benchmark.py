@@ -20,7 +20,7 @@ import can
 
 from needle.drivers.can import BusConfig, SimClock, StageBus, StageBusConfig, WallClock
 from needle.drivers.mock import MockFault, MockRig
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.errors import UserError
 
 SIM_FAULTS = (MockFault.HEARTBEAT_STOP, MockFault.OVER_CURRENT, MockFault.FOLLOWING_ERROR,

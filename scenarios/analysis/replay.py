@@ -14,13 +14,12 @@ from needle.control.config import ControlConfig
 from needle.control.controller import ControlLoop
 from needle.control.supervisor import Trigger
 from needle.drivers.sim.world import WorldConfig
-from needle.drivers.types import AxisStatus, EncoderSample
+from needle.types import AxisStatus, EncoderSample, TipObservation
 from needle.errors import DataError
 from needle.events import Fault, Severity
-from needle.perception.types import TipObservation
-from needle.scenarios.recorder import SCENARIO
+from needle.scenarios.record.recorder import SCENARIO
 from needle.scenarios.schema import ComparisonSection
-from needle.scenarios.runlog import LOG_NAME, LogDamagedError, read_run_log
+from needle.scenarios.record.runlog import LOG_NAME, LogDamagedError, read_run_log
 
 COMMAND_TOLERANCE = 1e-9   # m, m/s: a replay on the same build reproduces the commands exactly
 

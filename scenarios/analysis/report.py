@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from needle.drivers.types import AXES
+from needle.types import AXES
 
 MODE_ORDER = ["IDLE", "HOMING", "APPROACH", "INSERT", "TARGET_REACHED", "RETRACT", "TRACKING_LOST", "SEARCH",
               "FAULT", "QUICK_STOP"]
@@ -114,7 +114,7 @@ def write_report(recorder, metrics: dict, path: Path) -> None:
 
 def _shade(ax, t, absent, label=None) -> bool:
     """Grey spans where the tip is invisible; True if there were any."""
-    from needle.scenarios.metrics import _runs
+    from needle.scenarios.analysis.metrics import _runs
     runs = _runs(absent)
     for i, (start, end) in enumerate(runs):
         ax.axvspan(t[start], t[min(end, len(t) - 1)], color="grey", alpha=0.15, lw=0,

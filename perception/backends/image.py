@@ -1,5 +1,5 @@
-"""The tracker in the loop: the learned MambaXCTrack, the NCC baseline, or the simulated tracker
-(ground truth + the ways trackers fail) that isolates the controller from perception.
+"""The image trackers in the loop (the learned MambaXCTrack, the NCC baseline) behind the loop's tracker
+interface; the simulated tracker (drivers/sim/simulated_tracker.py) offers the same calls.
 
 All give `init(frame, box)`, `observe(frame) -> TipObservation` and `recentre(box)`: when the
 estimator has lost the tip, the runner moves the tracker's search region to where the estimate
@@ -10,13 +10,9 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import numpy as np
-
-from needle.control.model import ImagingModel
-from needle.control.simulated_tracker import SimulatedTracker
 from needle.errors import UserError
 from needle.perception.echo import tip_echo
-from needle.perception.types import TipObservation
+from needle.types import TipObservation
 
 
 def with_echo(observation: TipObservation, frame) -> TipObservation:
@@ -44,38 +40,6 @@ class ImageTracker:
         recentre = getattr(self.tracker, "recentre", None)
         if recentre is not None:
             recentre(box)
-
-
-class TruthTracker:
-    """control.SimulatedTracker driven by the world's ground truth (never by the estimate)."""
-
-    name = "simulated"
-
-    def __init__(self, config, imaging: ImagingModel, world, seed: int):
-        self.world = world
-        self.tracker = SimulatedTracker(config, imaging, seed=seed)
-
-    def init(self, frame, box) -> None:
-        pass
-
-    def observe(self, frame) -> TipObservation:
-        truth = self.world.ground_truth()
-        result = self.tracker.observe(frame.t_acquired, np.asarray(truth.tip_world), self.world.probe_pose(),
-                                      index=frame.index)
-        observation = with_echo(result.observation, frame)
-        if truth.absent and result.kind == "seen":
-            # shadowed or occluded: the image shows no tip, so the tracker finds none
-            return replace(observation, confidence=self.tracker.config.miss_confidence)
-        return observation
-
-    def recentre(self, box) -> None:
-        pass
-
-
-def build_tracker(section, world, imaging: ImagingModel, seed: int):
-    if section.kind == "simulated":
-        return TruthTracker(section.simulated, imaging, world, seed)
-    return build_image_tracker(section)
 
 
 def image_tracker_checkpoint(section):

@@ -1,14 +1,6 @@
-"""How the runner reaches the stage axes: in-process (`direct`) or over CANopen to mock drives.
-
-Both give the runner the same four calls per drive cycle: `command` each StageCommand, `cycle()`
-(-> EncoderSamples of that cycle), and on a fault `quick_stop(reason)`. With CANopen the mock drives
-(canopen LocalNodes on the python-can bus) command the axes from the RPDOs and answer with TPDOs, so
-the controller sees real CANopen traffic. The mock drives share this process (the world steps the
-physical axes), or, with `mock_process`, run in their own process like separate hardware (they step
-the axes; the world reads them back, see drivers/mock/process.py). Axes not in `drives.mocks` are
-drives the project did not write (real hardware, or tests/drivers/peers/cia402_e35.py): each is
-described by its `[drives.axes.<axis>]` table and the world follows its encoder.
-"""
+"""The `canopen` stage transport: the project's CANopen master (drivers/can) to CiA 402 drives on one
+python-can bus: mock drives backed by the world's axes (in this process or their own), and drives the
+project did not write, whose encoders the world follows."""
 from __future__ import annotations
 
 from typing import Callable, Optional
@@ -18,62 +10,8 @@ from needle.drivers.can.config import AxisDriveSection
 from needle.drivers.mock import MockRig
 from needle.drivers.mock.process import MockRigProcess
 from needle.drivers.sim.axis import AxisState, StageAxis
-from needle.drivers.types import AXES, AxisStatus, EncoderSample
-from needle.events import Event, Fault, Severity
-
-
-class DirectStages:
-    """The simulated axes commanded in-process (the drive's position loop lives in StageAxis)."""
-
-    transport = "direct"
-
-    def __init__(self, world, clock, on_event: Optional[Callable[[Event], None]] = None):
-        self.world = world
-        self.clock = clock
-        self.on_event = on_event
-        self.stopped = False
-
-    def start(self) -> None:
-        pass
-
-    @property
-    def sends_commands(self) -> bool:
-        """Whether setpoints reach the axes now (not after a quick stop)."""
-        return not self.stopped
-
-    def command(self, command) -> None:
-        if not self.stopped:
-            self.world.axes[command.axis].command(command.position, command.velocity)
-
-    def cycle(self) -> dict[str, EncoderSample]:
-        t = self.clock.now()
-        status = AxisStatus.ENABLED | AxisStatus.HOMED | (AxisStatus.QUICK_STOP if self.stopped else AxisStatus.NONE)
-        return {name: EncoderSample(t, name, axis.position, axis.velocity, status)
-                for name, axis in self.world.axes.items()}
-
-    def quick_stop(self, reason: str) -> None:
-        if not self.stopped:
-            self.stopped = True
-            self.after_step()
-            if self.on_event:
-                self.on_event(Event(self.clock.now(), "scenarios.stages", "QUICK_STOP",
-                                    f"quick stop of every axis ({reason})", Severity.WARNING))
-
-    def after_step(self) -> None:
-        # A quick stop brakes each axis at its acceleration limit and holds it where it comes to rest:
-        # the setpoint follows the braking axis with zero velocity.
-        if self.stopped:
-            for axis in self.world.axes.values():
-                axis.command(axis.position, 0.0)
-
-    def faults(self) -> list[Fault]:
-        return []
-
-    def inject(self, kind: str, axis: str, cycles: int = 1) -> None:
-        raise ValueError(f"injection '{kind}' needs drives.transport = 'canopen' (mock drives)")
-
-    def close(self) -> None:
-        pass
+from needle.types import AXES, AxisStatus, EncoderSample
+from needle.events import Event, Fault
 
 
 def stage_bus_config(drives, cycle: float, limits, simulated: bool = True) -> StageBusConfig:

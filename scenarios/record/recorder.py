@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.events import Event, Fault
-from needle.scenarios.run_folder import claim
-from needle.scenarios.runlog import LOG_NAME, LogStorageError, RunLog, to_plain
+from needle.scenarios.record.run_folder import claim
+from needle.scenarios.record.runlog import LOG_NAME, LogStorageError, RunLog, to_plain
 
 METRICS = "metrics.json"
 REPORT = "report.png"
@@ -153,7 +153,7 @@ class RunRecorder:
             self._guarded(self._overlay, frame, observation, step, truth, est_px, sigma)
 
     def _overlay(self, frame, observation, step, truth, est_px, sigma) -> None:
-        from needle.scenarios.overlay import OverlayVideo
+        from needle.scenarios.record.overlay import OverlayVideo
         if self._video is None:
             self._video = OverlayVideo(self.out / VIDEO, frame.image.shape, fps=1.0 / self.scenario.frame_period
                                        / self.scenario.output.video_every)
@@ -163,8 +163,8 @@ class RunRecorder:
     def close(self, end_reason: str) -> dict:
         """End record, log, metrics.json, report.png: each written if the storage still takes it. When
         something could not be written, a LogStorageError (one line) says what, after the rest is done."""
-        from needle.scenarios.metrics import run_metrics
-        from needle.scenarios.report import write_report
+        from needle.scenarios.analysis.metrics import run_metrics
+        from needle.scenarios.analysis.report import write_report
 
         lost: list[str] = []
         if self._video is not None:

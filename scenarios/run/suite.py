@@ -30,7 +30,7 @@ from pydantic import Field
 
 from needle.config import StrictModel, deep_merge, read_toml, validate
 from needle.errors import ConfigError
-from needle.scenarios.run_folder import folder_name, new_run_folder
+from needle.scenarios.record.run_folder import folder_name, new_run_folder
 from needle.scenarios.schema import DEFAULT_SCENARIO, SCENARIO_DIR, Scenario
 
 SUITE_DIR = SCENARIO_DIR / "suites"
@@ -214,7 +214,7 @@ def table(rows: list[dict]) -> str:
 def checked(name: str) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
     """The suite's runs, each validated and checked as `needle run --check` does (nothing runs, no
     folder is made); the first problem is a ConfigError that names the run."""
-    from needle.scenarios.runner import check_scenario
+    from needle.scenarios.run.runner import check_scenario
 
     path = find_suite(name)
     suite, scenarios = expand(path)
@@ -241,8 +241,8 @@ def check_suite(name: str, json_output: bool = False) -> int:
 def run_suite(name: str, out: Path | None, checkpoint: Path | None, json_output: bool = False) -> int:
     from needle.commands.common import emit_json, prepare_out
     from needle.commands.run import refuse_busy_bus
-    from needle.scenarios.runner import run_scenario
-    from needle.scenarios.stop_signals import raise_if_stopped
+    from needle.scenarios.run.runner import run_scenario
+    from needle.scenarios.run.stop_signals import raise_if_stopped
 
     suite, scenarios = checked(name)
     for _, scenario in scenarios:

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from needle.control.model import ImagingModel
+from needle.control.kinematics import ImagingModel
 from needle.geometry import box_around
 
 PATCH_DEPTHS = (8e-3, 14e-3)  # m below the target, one patch straight below and one beyond, at each

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needle.drivers.types import AXES
+from needle.types import AXES
 from needle.events import Fault
 
 MM = 1e3

@@ -28,27 +28,28 @@ from needle.errors import ConfigError
 from needle.control.calibration import NeedleCalibration
 from needle.control.config import ControlConfig
 from needle.control.controller import ControlLoop
-from needle.control.model import ImagingModel
+from needle.control.kinematics import ImagingModel
 from needle.control.reachability import check_reachable
 from needle.control.supervisor import Mode, Trigger
-from needle.control.types import TrackingStatus
+from needle.types import TrackingStatus
 from needle.drivers.can.clock import SimClock, WallClock
 from needle.drivers.igtl.run_stream import RunStream
 from needle.drivers.sim.world import World
 from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault, Severity
 from needle.geometry import box_around
-from needle.scenarios.bench_calibration import needle_calibration
-from needle.scenarios.control_setup import BenchKnowledge, control_config_for
-from needle.scenarios.background_tracker import BackgroundTracker, TrackerFailed, TrackerProcess
-from needle.scenarios.frame_check import FrameCheck
-from needle.scenarios.injections import InjectionPlan
-from needle.scenarios.recorder import RunRecorder
+from needle.scenarios.run.bench_calibration import needle_calibration
+from needle.scenarios.run.control_setup import BenchKnowledge, control_config_for
+from needle.perception.backends.background import BackgroundTracker, TrackerFailed, TrackerProcess
+from needle.scenarios.run.frame_check import FrameCheck
+from needle.scenarios.run.injections import InjectionPlan
+from needle.scenarios.record.recorder import RunRecorder
 from needle.scenarios.schema import Scenario
-from needle.scenarios.target_tracking import TissueTarget
-from needle.scenarios.stages import CanStages, DirectStages, stage_bus_config
-from needle.scenarios.stop_signals import deferred, raise_if_stopped, uninterrupted
-from needle.scenarios.trackers import build_tracker
+from needle.scenarios.run.target_tracking import TissueTarget
+from needle.drivers.stages.canopen import CanStages, stage_bus_config
+from needle.drivers.stages.direct import DirectStages
+from needle.scenarios.run.stop_signals import deferred, raise_if_stopped, uninterrupted
+from needle.scenarios.run.tracker_choice import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
 STEP_OVERRUN_PERIODS = 2.0   # real time: a control step (estimate + MPC + checks) longer than this many frame periods faults
@@ -276,7 +277,7 @@ class ClosedLoopRun:
                     if t >= scenario.clock.duration:
                         end_reason = "duration"
                         break
-        except KeyboardInterrupt as interrupt:      # Ctrl-C, or SIGTERM / SIGHUP (scenarios/stop_signals.py)
+        except KeyboardInterrupt as interrupt:      # Ctrl-C, or SIGTERM / SIGHUP (scenarios/run/stop_signals.py)
             end_reason = str(interrupt) or "interrupted by the operator"
             self.stages.quick_stop(end_reason)
             raise

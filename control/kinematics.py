@@ -10,11 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle.geometry import ImageGeometry, ProbePose
-
 from needle.control.config import NeedleKinematics, ProbeKinematics
-
-PROBE_AXES = ("probe_x", "probe_y", "probe_z")
+from needle.geometry import ImageGeometry, ProbePose
+from needle.types import PROBE_AXES
 
 
 @dataclass(frozen=True)

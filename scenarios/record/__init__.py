@@ -1,0 +1,2 @@
+"""What a run writes as it goes: the run folder, the append-only MCAP log, the recorder and the overlay
+video."""
