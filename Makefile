@@ -30,7 +30,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/needle bench $(ARGS)
 
-# Training data: the randomised fast renderer only (~8 min on 2 cores, ~36k images), and its test
+# Training data: the randomised fast renderer only (minutes on 2 cores; ~36k images), and its test
 # split at full frame rate for the in-domain figures.
 training-data: $(STAMP)
 	$(BIN)/needle synth --preset randomised --out data/randomised --workers 2
@@ -39,7 +39,7 @@ training-data: $(STAMP)
 # The cross-domain comparison (perception/training/campaigns/comparison.toml): the shipped recipe with
 # 2 seeds (randomised-zoom.toml), v3 (ConvX-Corr) with 2 seeds, v4 (no motion), the per-submap scan and
 # the two recipes it was chosen against (robust, plain lite),
-# one budget, two at a time (~1.5 h each on the 2-core CPU); stop it any time and run it again to go
+# one budget, two at a time (hours each on a 2-core CPU); stop it any time and run it again to go
 # on. Then every finished run on the three test sets (make test-sets, make training-data) with NCC.
 CAMPAIGN := $(BIN)/python -m needle.perception.training.campaign
 SHIPPED_RUN ?= zoom-s0
@@ -56,8 +56,8 @@ ablation: $(STAMP)
 	$(CAMPAIGN) perception/training/campaigns/ablation.toml
 	$(CAMPAIGN) perception/training/campaigns/ablation.toml --eval
 
-# The test sets that separate trackers: the hard test set from the fast renderer (~5 min) and from the
-# physically based renderer (evaluation only; ~3 CPU-hours for all 18 insertions, so PHYSICS_SEQUENCES
+# The test sets that separate trackers: the hard test set from the fast renderer (minutes) and from the
+# physically based renderer (evaluation only; CPU-hours for all 18 insertions, so PHYSICS_SEQUENCES
 # picks a subset: the default is the six 50-degree insertions, ~4,000 frames). One numba thread per
 # export worker, or the workers' thread pools oversubscribe the cores.
 PHYSICS_SEQUENCES ?= *_50deg_*

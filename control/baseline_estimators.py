@@ -1,4 +1,5 @@
-"""The two estimators the fused one is compared against (issue 5: the value of closing the loop).
+"""The two estimators the fused one is compared against, to show what closing the loop is worth
+(`needle run --suite comparison` runs each scenario once per estimator).
 
 - OpenLoopEstimator: encoder kinematics only. The tip is taken to be where `entry + s * direction`
   puts it; images are ignored, so bending and axial lag go uncorrected. It always reports

@@ -1,8 +1,8 @@
 """Kinematics of the loop: needle-stage depth -> kinematic tip, probe encoders -> probe pose,
 image pixel -> probe frame -> world, and the tip's position relative to the imaging plane.
 
-The probe stage only translates (DESIGN.md §3), so P stays parallel to W and every map here is
-affine: that keeps the estimator linear and the MPC a QP.
+The probe stage only translates (docs/ARCHITECTURE.md, "Frames, units and time"), so P stays
+parallel to W and every map here is affine: that keeps the estimator linear and the MPC a QP.
 """
 from __future__ import annotations
 

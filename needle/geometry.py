@@ -1,4 +1,4 @@
-"""Frames and image geometry shared by every module (DESIGN.md §3).
+"""Frames and image geometry shared by every module (docs/ARCHITECTURE.md, "Frames, units and time").
 
 World W: fixed to the bench. Probe P: origin at the centre of the probe face, x lateral (image left
 to right), z axial (depth, into tissue), y elevation (out of the image plane). The probe stage only

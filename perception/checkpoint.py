@@ -1,5 +1,5 @@
 """Tracker checkpoints: weights plus the ModelConfig that built them, loadable without executing
-pickled code (DESIGN.md §5).
+pickled code (docs/ARCHITECTURE.md, "Formats").
 
 File = `torch.save` of a plain dict {"format", "version", "config" (JSON text), "meta" (JSON text),
 "state_dict" (name -> tensor)}, read back with `torch.load(..., weights_only=True)`, which only

@@ -6,7 +6,8 @@ from pathlib import Path
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_MODEL = CHECKPOINT_DIR / "lite.pt"
-# Baselines trained with the same budget as the shipped model (issue 7): label -> file.
+# Baselines trained with the same budget as the shipped model, so that a comparison with it is fair:
+# label -> file.
 BASELINES = {"v3-convxcorr": CHECKPOINT_DIR / "lite_v3.pt", "v4-nomotion": CHECKPOINT_DIR / "lite_v4.pt"}
 
 

@@ -5,10 +5,9 @@ between parallel regions unless OMP_WAIT_POLICY=PASSIVE. A lite forward pass is 
 torch ops with the numba scan kernels between them, so with 2 torch threads the spinning worker holds
 a core for the whole pass: inside the process it competes with numba's scan workers (the "workqueue"
 layer, whose threads sleep when idle), outside with every other process, and on a busy 2-core machine
-each op's barrier then waits for a descheduled spinner. Measured by `needle bench tracker` on the shared
-2-core machine: lite at 3.3 frames/s with 2 torch threads against 24 with one; a bare lite forward pass
-at load ~10, 1 / 2 torch threads: 94-148 ms / 720-910 ms with the default policy, 71-107 / 66-88 ms
-with OMP_WAIT_POLICY=PASSIVE.
+each op's barrier then waits for a descheduled spinner. On a loaded 2-core machine two spinning torch
+threads then made the tracker several times slower than one, and OMP_WAIT_POLICY=PASSIVE removed the
+difference; `needle bench tracker --threads 2` measures 2 threads against 1 in the same run.
 
 So (1) importing needle.perception sets OMP_WAIT_POLICY=PASSIVE unless the environment already names a
 policy; it counts only if torch is not loaded yet (libgomp reads it once, at load), and processes

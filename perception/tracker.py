@@ -1,5 +1,5 @@
-"""Streaming tip tracker (DESIGN.md §4): `Tracker.init(frame, box)`, then `Tracker.track(frame)` per frame
--> TipObservation.
+"""Streaming tip tracker: `Tracker.init(frame, box)`, then `Tracker.track(frame)` per frame
+-> TipObservation (docs/ARCHITECTURE.md, "Boundary types").
 
 Frames are duck-typed: anything with `.image` (H x W uint8, or H x W x 3) and `.t_acquired` (s), such as
 needle.types.Frame; a bare numpy image is accepted too (t_acquired = 0).
@@ -66,7 +66,7 @@ class TrackerConfig(StrictModel):
     search_factor: float = Field(4.0, gt=0)
     min_search_px: float = Field(64.0, gt=0)
     max_search_px: float = Field(1024.0, gt=0)
-    device: str = "auto"                          # "auto": CUDA when present, else CPU (DESIGN.md §7)
+    device: str = "auto"                          # "auto": CUDA when present, else CPU
     # CPU threads of the tracker's own forward passes, torch intra-op and the numba scan together
     # (perception/threads.py; restored afterwards; None = leave both as they are). Two where the machine
     # has them: the scan is most of a lite frame and splits well over two cores, and with idle OpenMP
@@ -104,7 +104,7 @@ class TrackerConfig(StrictModel):
     redetect_reach_boxes: Optional[float] = Field(None, gt=0)
     redetect_reach_boxes_per_s: float = Field(2.0, ge=0)
     # One dummy forward at the first init, so that JIT compilation / kernel-cache loading (numba,
-    # CUDA) happens before the first real frame rather than as a ~1 s latency spike in the loop.
+    # CUDA) happens before the first real frame rather than as a latency spike in the loop.
     warm_up: bool = True
 
 

@@ -1,4 +1,4 @@
-"""Scenario files (TOML, validated on load; DESIGN.md §5).
+"""Scenario files (TOML, validated on load; docs/ARCHITECTURE.md, "Formats").
 
 A scenario names the bench (the simulated world), the insertion (speed, target), the tracker, the
 controller settings, the clock, the drives and their transport, the image source and the injections.

@@ -1,5 +1,5 @@
-"""The two clocks a run can use (DESIGN.md §3): a simulation clock advanced by the runner, and the
-monotonic wall clock of a hardware-in-the-loop run. Drivers only ever call `now()`."""
+"""The two clocks a run can use (docs/ARCHITECTURE.md, "Clocks"): a simulation clock advanced by the
+runner, and the monotonic wall clock of a hardware-in-the-loop run. Drivers only ever call `now()`."""
 from __future__ import annotations
 
 import threading

@@ -1,4 +1,5 @@
-"""Export simulated insertions as a GOT-10k dataset (DESIGN.md §5) through the project's one writer.
+"""Export simulated insertions as a GOT-10k dataset (docs/ARCHITECTURE.md, "Formats") through the
+project's one writer.
 
 Per sequence folder: frames, groundtruth.txt, absence.label, meta.json (mm_per_px, fps, categories,
 the simulation parameters), and with frame_step k > 1 the full-rate trajectory side files that the

@@ -61,7 +61,8 @@ class TextureLayout:
 
 
 class Renderer:
-    """Renders 8-bit B-mode images of one medium. Construction precomputes the textures (~0.5 s)."""
+    """Renders 8-bit B-mode images of one medium. Construction precomputes the textures, which takes far
+    longer than rendering a frame."""
 
     slab_count = 6
     top_margin = 0.012     # m of coupling gel / air above the tissue surface in the texture

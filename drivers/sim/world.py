@@ -1,4 +1,5 @@
-"""The simulated bench (DESIGN.md §3): needle stage, needle-tissue interaction, tissue, probe stage.
+"""The simulated bench: needle stage, needle-tissue interaction, tissue, probe stage (frames and units:
+docs/ARCHITECTURE.md, "Frames, units and time").
 
 Physics only: no images and no files here. The renderer reads an immutable `Scene` from
 `World.snapshot()`; exporters read `World.ground_truth()`.

@@ -1,4 +1,5 @@
-"""Flags shared by every subcommand (DESIGN.md §6), defined once so they read the same everywhere."""
+"""Flags shared by every subcommand (docs/ARCHITECTURE.md, "Commands"), defined once so they read the
+same everywhere."""
 from __future__ import annotations
 
 import argparse

@@ -1,7 +1,8 @@
 """The tracker off the control thread, for real-time runs: the drive cycles keep their 90 Hz deadlines
-while the tracker works on a frame (~25 ms on this CPU), and each observation reaches the estimator when
-it is done, with its measured latency. One frame in flight at a time: a frame that arrives while the
-tracker is still busy is not tracked (counted), as on a real scanner feeding a slower tracker.
+while the tracker works on a frame (on a CPU, a large part of a frame period), and each observation
+reaches the estimator when it is done, with its measured latency. One frame in flight at a time: a
+frame that arrives while the tracker is still busy is not tracked (counted), as on a real scanner
+feeding a slower tracker.
 
 Two ways to run it, with the same calls (`init`, `recentre`, `submit`, `busy`, `poll`, `close`):
 - `TrackerProcess` (image trackers): the tracker in its own process. Its Python work (a forward pass

@@ -1,4 +1,5 @@
-"""GOT-10k style tracking datasets (DESIGN.md §5): one reader and one writer for the whole project.
+"""GOT-10k style tracking datasets (docs/ARCHITECTURE.md, "Formats"): one reader and one writer for
+the whole project.
 
 A sequence folder holds `NNNNNNNN.jpg|png` frames (1-based, 8 digits, grayscale), `groundtruth.txt`
 (one `x,y,w,h` line per frame, pixels, 0-based top-left origin; the tip is the box centre; present

@@ -1,4 +1,4 @@
-"""Tracking metrics as in the pysot toolkit (DESIGN.md §5).
+"""Tracking metrics as in the pysot toolkit (docs/ARCHITECTURE.md, "Formats").
 
 - success AUC: mean over the 21 IoU thresholds 0, 0.05, ..., 1 of the fraction of frames with
   IoU > threshold (strict, so a perfect track scores 20/21, as in pysot);

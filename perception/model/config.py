@@ -127,7 +127,8 @@ class ModelConfig(StrictModel):
 
 PAPER = dict(name="paper", backbone="resnet50", backbone_stride=16, dim=128, expand=2, heads=4, state=16,
              search_size=384, template_size=192, motion_length=60, motion_token_stride=1, head_channels=128)
-# lite: sized for >= 30 frames/s on a 2-core CPU and ~1 h CPU training (issue 8; see the bench figures).
+# lite: sized to keep up with the scanner's frame rate on a 2-core CPU and to train on a CPU alone
+# (`needle bench tracker` measures its frames/s).
 LITE = dict(name="lite", backbone="lite", backbone_stride=8, lite_widths=(16, 32, 64), dim=32, expand=2,
             heads=2, state=8, search_size=128, template_size=64, motion_length=60, motion_token_stride=4,
             head_channels=32)

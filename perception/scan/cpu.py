@@ -28,8 +28,8 @@ from numba import njit, prange, types
 from numba.extending import intrinsic, overload
 
 # Threading layer: numba's OpenMP layer keeps its threads spinning after each kernel, and so does
-# torch's OpenMP pool; in one process on 2 cores they starve each other (measured: lite forward median
-# ~120-200 ms with "omp" vs ~16 ms with "workqueue"). workqueue threads sleep when idle. It is not
+# torch's OpenMP pool; in one process on 2 cores they starve each other (a lite forward pass is many
+# times slower with "omp" than with "workqueue"). workqueue threads sleep when idle. It is not
 # safe for concurrent launches from several Python threads, hence _LAUNCH_LOCK. An explicit
 # NUMBA_THREADING_LAYER in the environment wins.
 if "NUMBA_THREADING_LAYER" not in os.environ:
@@ -89,7 +89,8 @@ def _fexp_overload(x):
 def _forward_kernel(u, delta, A, Bt, Ct, Dv, y):
     """u, delta, y: (b, D, L); A: (D, N); Bt, Ct: (b, G, L, N) time-major so the state loop is contiguous.
     Two passes per (batch, channel): all exp(delta A) first (a dependency-free loop LLVM vectorises),
-    then the recurrence (pure multiply-adds); measured ~2x faster than exp inside the recurrence."""
+    then the recurrence (pure multiply-adds), which is faster than exp inside the recurrence
+    (`needle bench tracker` reports the fast-vs-reference scan ratio)."""
     batch, channels, length = u.shape
     groups = Bt.shape[1]
     nstate = A.shape[1]

@@ -15,12 +15,13 @@ precomputed speckle textures.
   calibration.py   the point response along depth: speckle normalisation, dB levels -> amplitudes
   renderer.py      `PhysicsRenderer`: the class `needle synth --renderer physics` uses
   presets.py       the physics scanner's default display geometries (linear, convex)
-  bench.py         frames/s against the fast renderer in the same run; PSF figures
+  benchmark.py     frames/s against the fast renderer in the same run; PSF figures
   reference.py     the PSF against pymust (SIMUS), an optional reference (pip install .[reference])
   sheet.py         physics vs fast renderer on the same hard-test scenes (contact sheet)
 
 Use: `needle synth --renderer physics --preset hard-test` (the exporter builds one PhysicsRenderer
 per sequence with `PhysicsRenderer.for_world`), `needle bench render --renderer physics`,
-`python -m needle.drivers.sim.physics.reference`. Costs: a few tenths of a CPU second per frame
-(scatterer count x receive aperture), 50-100x the fast renderer; numba uses every core it is given.
+`python -m needle.drivers.sim.physics.reference`. Costs: far more per frame than the fast renderer
+(scatterer count x receive aperture; `needle bench render --renderer physics` measures both in the
+same run); numba uses every core it is given.
 """
