@@ -211,7 +211,7 @@ class GroundTruth:
 
 
 class World:
-    """Deterministic seeded bench. `axes` are the stage axes keyed by drivers.types.AXES."""
+    """Deterministic seeded bench. `axes` are the stage axes keyed by needle.types.AXES."""
 
     def __init__(self, config: WorldConfig | None = None, seed: int = 0):
         self.config = config or WorldConfig()
