@@ -1,19 +1,20 @@
-"""Package list for the folder -> `needle.*` mapping declared in pyproject.toml.
+"""Package list for the folder -> `needle.*` mapping that pyproject.toml's `package-dir` declares (the
+one place it is written). setuptools' automatic discovery cannot follow a package-dir mapping, so every
+sub-package of each mapped folder is found here and named into the `needle` namespace."""
+import tomllib
+from pathlib import Path
 
-setuptools' automatic discovery cannot follow a package-dir mapping, so every sub-package of
-each card folder is found here and renamed into the `needle` namespace.
-"""
 from setuptools import find_packages, setup
 
-FOLDERS = {"needle": "needle", "perception": "needle.perception", "control": "needle.control",
-           "drivers": "needle.drivers", "scenarios": "needle.scenarios"}
+ROOT = Path(__file__).resolve().parent
+PACKAGE_DIR = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
 
 
 def _packages() -> list[str]:
     names = []
-    for folder, namespace in FOLDERS.items():
+    for namespace, folder in PACKAGE_DIR.items():
         names.append(namespace)
-        names += [f"{namespace}.{sub}" for sub in find_packages(where=folder)]
+        names += [f"{namespace}.{sub}" for sub in find_packages(where=str(ROOT / folder))]
     return names
 
 

@@ -10,7 +10,7 @@ The image measures the tip only in the imaging plane (lateral x and depth z of P
 to W); its elevation is the probe's, to within the beam. So the insertion fits the in-plane heading
 of the axis and its in-plane intercept, and the elevation component of the direction and entry stays
 the registration's. The tissue's axial lag (the tip's cut length follows the stage depth through a
-first-order lag, see control.model.AxialLag) shows as the tip going on after the stage stops: its
+first-order lag, see control.kinematics.AxialLag) shows as the tip going on after the stage stops: its
 time constant is the one whose lag-filtered stage depth explains the tracked tip best.
 """
 from __future__ import annotations

@@ -11,7 +11,7 @@ from needle.errors import DataError
 
 
 class EncoderSample(Protocol):
-    """What control reads from drivers.types.EncoderSample (control does not import drivers)."""
+    """What control reads from needle.types.EncoderSample (control does not import the drivers)."""
 
     t: float
     axis: str

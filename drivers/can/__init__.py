@@ -12,7 +12,7 @@ Sim-clock dry run (deterministic; the runner owns time)::
     bus = StageBus(config, clock, on_event=log.write)
     bus.start(); bus.enable()
     while running:
-        for command in stage_commands:          # control.types.StageCommand
+        for command in stage_commands:          # needle.types.StageCommand
             bus.command(command)                # raises MotionRefused once a fault is latched
         samples = bus.cycle()                   # {axis: EncoderSample at this SYNC's time}
         world.step(config.cycle_period); clock.advance(config.cycle_period)

@@ -32,9 +32,8 @@ from typing import Optional
 
 import can
 from can import BusABC, CanProtocol, Message
-from can.interfaces.udp_multicast.utils import pack_message, unpack_message
-
 from needle.drivers.can.errors import DriveError
+from needle.drivers.can.udp_wire import pack_message, unpack_message
 
 LOOPBACK = "127.0.0.1"
 MAX_DATAGRAM = 4096
@@ -107,7 +106,7 @@ class LoopbackMulticastBus(BusABC):
                 self.foreign[(host, port)] = self.foreign.get((host, port), 0) + 1
             return None
         try:
-            message = unpack_message(data, replace={"timestamp": stamp}, check=True)
+            message = unpack_message(data, stamp)
             if message.is_fd or not isinstance(message.data, (bytes, bytearray)):
                 raise ValueError("not a classic CAN frame")
         except Exception:       # whatever a datagram holds, it must not end the receive thread

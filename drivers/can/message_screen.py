@@ -16,7 +16,7 @@ EMCY_BASE, HEARTBEAT_BASE, SDO_RESPONSE_BASE, SDO_REQUEST_BASE = 0x80, 0x700, 0x
 MASTER_SENT = {0x000, 0x080}          # NMT and SYNC (sent by masters; another master's are not ours)
 
 
-class FrameScreen(can.Listener):
+class MessageScreen(can.Listener):
     def __init__(self):
         self.expected: dict[int, tuple[int, ...]] = {}   # COB-ID -> allowed lengths
         self.names: dict[int, str] = {}

@@ -108,7 +108,7 @@ class TipPublisher:
         self.sent += 1
 
     def publish_tip(self, tip_world, status: str, direction=None, timestamp: Optional[float] = None) -> None:
-        """`tip_world`: (3,) metres in W; `status`: e.g. control.types.TrackingStatus value."""
+        """`tip_world`: (3,) metres in W; `status`: e.g. needle.types.TrackingStatus value."""
         c = self.config
         self._publish(pyigtl.TransformMessage(tip_matrix(tip_world, direction), timestamp=timestamp,
                                               device_name=c.tip_device))

@@ -1,4 +1,5 @@
-"""Simulated bench: the world (needle, tissue, probe stage) and the ultrasound renderer.
+"""The plant stand-ins: the world (needle, tissue, probe stage), the ultrasound renderers and the
+simulated tracker, with the ground truth that evaluation (never the controller) reads.
 
   axis.py            one simulated stage axis (drive position loop + mechanics)
   world.py           the bench physics: needle stage, bending, lag/slip, tissue motion, probe stage,
@@ -14,6 +15,8 @@
   contact_sheets.py  docs/ contact sheets of the randomised renderer
   sequences.py       one sequence: set-up + seeded spread + the frame loop
   dataset_export.py  GOT-10k export, splits, contact sheet (`needle synth`)
-  bench.py           `needle bench render`
+  simulated_tracker.py  ground truth + the ways a tracker fails, behind the loop's tracker calls
+  ground_truth.py    ground-truth tip sources for evaluation
+  benchmark.py       `needle bench render`
   demo.py            open-loop simulator demo to a run folder (python -m needle.drivers.sim.demo)
 """

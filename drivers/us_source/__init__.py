@@ -1,4 +1,4 @@
-"""Ultrasound image sources. Each produces `drivers.types.Frame`s with acquisition timestamps:
+"""Ultrasound image sources. Each produces `needle.types.Frame`s with acquisition timestamps:
 
 - `SimulatedScanner`: renders the simulated world at the probe's current pose,
 - `ReplaySource`: a GOT-10k sequence folder or a video file (OpenCV), at the recorded rate or as

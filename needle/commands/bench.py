@@ -11,7 +11,7 @@ from needle.commands.common import add_json, add_seed, emit_json
 TARGETS = {
     "render": ("needle.drivers.sim.benchmark", "simulated ultrasound rendering speed (frames/s)"),
     "tracker": ("needle.perception.benchmark", "tracker frames/s, parameters, time split, scan speed-up"),
-    "control": ("needle.control.benchmark", "estimator, MPC and ruckig update times"),
+    "control": ("needle.scenarios.run.control_benchmark", "estimator, MPC and ruckig update times"),
     "can": ("needle.drivers.can.benchmark", "CAN traffic per control cycle and fault-to-stop times"),
     "igtl": ("needle.drivers.igtl.benchmark", "OpenIGTLink image client: CPU while PLUS is down, time to resume"),
     "timer": ("needle.scenarios.run.timer_benchmark", "wake-up lateness of a bare periodic loop at 30/60/90 Hz (real-time floor)"),

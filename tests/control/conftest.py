@@ -60,7 +60,7 @@ class Plant:
         return [EncoderSample(self.t, name, axis.position, axis.velocity) for name, axis in self.axes.items()]
 
 
-import pytest  # noqa: E402
+import pytest
 
 
 @pytest.fixture

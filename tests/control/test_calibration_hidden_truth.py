@@ -18,7 +18,7 @@ from needle.scenarios.run.control_setup import BenchKnowledge, control_config_fo
 from needle.scenarios.schema import load_scenario
 
 CONTROL = Path(needle.control.__file__).resolve().parent
-WIRING = Path(needle.scenarios.__file__).resolve().parent / "control_setup.py"
+WIRING = Path(needle.scenarios.__file__).resolve().parent / "run" / "control_setup.py"
 
 
 def _imports(path: Path) -> set[str]:

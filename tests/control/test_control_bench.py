@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from needle.control import benchmark as bench
+from needle.scenarios.run import control_benchmark as bench
 
 
 def test_bench_reports_every_figure():

@@ -190,9 +190,9 @@ def test_reachability_of_targets_and_tips():
 
 
 # ------------------------------------------------------------------ the supervisor's budget and named stops
-from needle.control.safety import SafetyMonitor  # noqa: E402
-from needle.control.supervisor import Mode, StageState, Supervisor  # noqa: E402
-from needle.types import StageCommand, StateEstimate  # noqa: E402
+from needle.control.safety import SafetyMonitor
+from needle.control.supervisor import Mode, StageState, Supervisor
+from needle.types import StageCommand, StateEstimate
 
 
 

@@ -7,13 +7,13 @@ import pytest
 
 world_module = pytest.importorskip("needle.drivers.sim.world")
 
-from needle.types import TipObservation  # noqa: E402
+from needle.types import TipObservation
 
-from needle.control.config import (AxisLimit, ControlConfig, NeedleKinematics, ProbeKinematics,  # noqa: E402
+from needle.control.config import (AxisLimit, ControlConfig, NeedleKinematics, ProbeKinematics,
                                    StageLimits, SupervisorConfig, TrajectoryConfig)
-from needle.control.controller import ControlLoop  # noqa: E402
-from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig  # noqa: E402
-from needle.control.supervisor import Mode, Trigger  # noqa: E402
+from needle.control.controller import ControlLoop
+from needle.drivers.sim.simulated_tracker import SimulatedTracker, SimulatedTrackerConfig
+from needle.control.supervisor import Mode, Trigger
 
 CYCLE = 1.0 / 240.0
 
@@ -44,7 +44,7 @@ def test_insertion_into_the_simulated_world_lands_on_the_target():
     tracker = SimulatedTracker(SimulatedTrackerConfig(latency=0.03, dropout_probability=0.05),
                                loop.estimator.imaging, seed=3)
 
-    class Sample:  # what drivers.types.EncoderSample carries
+    class Sample:  # what needle.types.EncoderSample carries
         def __init__(self, t, axis, position, velocity):
             self.t, self.axis, self.position, self.velocity = t, axis, position, velocity
 

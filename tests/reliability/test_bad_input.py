@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from needle.cli import main as cli_main
@@ -26,11 +26,10 @@ from needle.geometry import ImageGeometry
 from needle.scenarios.run.frame_check import FrameCheck
 from needle.scenarios.schema import Scenario, load_scenario
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
+from fuzzing import SETTINGS
+from matrix import BASE
 
 ROOT = Path(__file__).resolve().parents[2]
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 # ------------------------------------------------------------------ scenario / config files
 # (section, key, a value of the wrong type) for keys the loader must check

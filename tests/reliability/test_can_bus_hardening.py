@@ -12,13 +12,14 @@ from pathlib import Path
 
 import can
 import pytest
-from can.interfaces.udp_multicast.utils import pack_message
 
 from needle.cli import main
 from needle.drivers.can import cia402 as ds
 from needle.drivers.can import StageBus, StageBusConfig, WallClock
 from needle.drivers.can.errors import DriveError
+from needle.drivers.can.udp_wire import pack_message
 from needle.drivers.sim.axis import StageAxis
+from scenario_builder import multicast_drives, short_scenario
 
 STRAYS = [b"", b"\x00", b"not msgpack at all", b"\xc1\xc1\xc1", bytes(range(256)) * 4,
           b"\x81\xa1a\x01",                                  # msgpack, but no CAN frame
@@ -148,37 +149,12 @@ def test_a_second_master_on_the_same_port_is_refused_with_the_port_named(multica
     StageBus(StageBusConfig(bus=multicast_bus), WallClock()).close()      # free again once the first is closed
 
 
-REALTIME = """
-name = "stray"
-seed = 3
-[world]
-medium = "phantom"
-case = "in_plane_moving"
-insertion_angle_deg = 30.0
-[insertion]
-speed = 0.002
-target_depth = 0.03
-start_delay = 0.3
-[tracker]
-kind = "simulated"
-[clock]
-mode = "realtime"
-cycles_per_frame = 1
-duration = 6.0
-[drives]
-transport = "canopen"
-interface = "udp_multicast"
-channel = "{channel}"
-port = {port}
-mock_process = true
-[output]
-video = false
-"""
 
 
 def _realtime_scenario(tmp_path, bus) -> Path:
     path = tmp_path / "stray.toml"
-    path.write_text(REALTIME.format(channel=bus.channel, port=bus.port))
+    path.write_text(short_scenario("stray", duration=6.0, clock={"mode": "realtime", "cycles_per_frame": 1},
+                                   drives=multicast_drives(bus, mock_process=True)))
     return path
 
 

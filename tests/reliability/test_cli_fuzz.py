@@ -18,8 +18,7 @@ from hypothesis import strategies as st
 
 from needle.cli import main as cli_main
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
+from matrix import BASE
 
 FUZZ = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 SCENARIO = BASE.split("[[injections]]")[0].format(name="fuzz", tracker="simulated", duration=2.0,

@@ -10,8 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
+from matrix import BASE
 
 from needle.scenarios.analysis.replay import replay
 from needle.scenarios.record.runlog import LOG_NAME, read_run_log

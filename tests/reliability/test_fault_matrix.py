@@ -7,14 +7,12 @@ the run ends in the row's designed safe state (QUICK_STOP: every axis at rest; t
 the needle held while the probe may search); what was logged before the fault is intact; and
 `needle replay` reproduces the run's decisions from its log."""
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import REST_SPEED, ROWS, T_FAULT, log_records, run_row  # noqa: E402
+from matrix import REST_SPEED, ROWS, T_FAULT, log_records, run_row
 
 from needle.scenarios.analysis.replay import replay
 

@@ -20,8 +20,7 @@ from needle.scenarios.record import runlog
 from needle.scenarios.analysis.replay import replay
 from needle.scenarios.record.runlog import LOG_NAME, read_run_log
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
+from matrix import BASE
 
 SCENARIO = BASE.split("[[injections]]")[0].format(name="fulldisk", tracker="simulated", duration=60.0,
                                                    transport="direct", extra="")

@@ -28,8 +28,7 @@ from needle.perception import checkpoint as ckpt
 from needle.perception.datasets.got10k import load_dataset, load_sequence
 from needle.scenarios.schema import Scenario
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
+from matrix import BASE
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "perception" / "checkpoints"

@@ -15,9 +15,8 @@ from hypothesis import strategies as st
 from needle.errors import ConfigError, UserError
 from needle.scenarios.analysis.replay import replay
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
-from test_bad_input import SETTINGS  # noqa: E402
+from matrix import BASE
+from fuzzing import SETTINGS
 
 SCENARIO = BASE.split("[[injections]]")[0].format(name="{name}", tracker="simulated", duration=60.0,
                                                    transport="direct", extra="")

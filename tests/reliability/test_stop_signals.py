@@ -14,8 +14,7 @@ import pytest
 
 from needle.scenarios.record.runlog import LOG_NAME, read_run_log
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import BASE  # noqa: E402
+from matrix import BASE
 
 # the needle holds at the target until the duration ends: the run is still going when the signal comes
 SIM = BASE.split("[[injections]]")[0].format(name="signalled", tracker="simulated", duration=60.0,

@@ -8,35 +8,17 @@ from needle.errors import ConfigError
 from needle.scenarios.analysis.replay import replay
 from needle.scenarios.record.runlog import read_run_log
 from needle.scenarios.schema import load_scenario
+from scenario_builder import short_scenario
 
-SHORT = """
-name = "short"
-seed = 3
-[world]
-medium = "phantom"
-case = "in_plane_moving"
-insertion_angle_deg = 30.0
-curvature = 0.5
-axial_loss = 0.03
-[insertion]
-speed = 0.002
-target_depth = 0.03
-start_delay = 0.3
-hold = 0.5
-[tracker]
-kind = "{tracker}"
-[clock]
-duration = 25.0
-[drives]
-transport = "{transport}"
-channel = "{channel}"
-{extra}
-"""
+CURVED = {"curvature": 0.5, "axial_loss": 0.03}    # the bent needle with axial lag the estimator must handle
+
 
 
 def scenario_file(tmp_path, tracker="simulated", transport="direct", extra=""):
     path = tmp_path / f"short_{tracker}_{transport}.toml"
-    path.write_text(SHORT.format(tracker=tracker, transport=transport, channel=f"test-{tmp_path.name}", extra=extra))
+    path.write_text(short_scenario(tracker=tracker, duration=25.0, world=CURVED, insertion={"hold": 0.5},
+                                   drives={"transport": transport, "channel": f"test-{tmp_path.name}"},
+                                   video=None, extra=extra))
     return path
 
 

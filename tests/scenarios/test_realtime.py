@@ -16,6 +16,7 @@ from needle.errors import ConfigError, UserError
 from needle.geometry import ImageGeometry
 from needle.perception.backends.background import BackgroundTracker, TrackerProcess
 from needle.scenarios.schema import TrackerSection, load_scenario
+from scenario_builder import multicast_drives, short_scenario
 
 
 
@@ -86,31 +87,9 @@ def test_tracker_process_tracks_frames_and_refuses_a_missing_checkpoint(tmp_path
 
 
 def test_realtime_dry_run_over_canopen_to_a_mock_drive_process(tmp_path, multicast_bus):
-    bus = multicast_bus
-    text = f"""
-name = "realtime-short"
-seed = 3
-[world]
-medium = "phantom"
-case = "in_plane_moving"
-insertion_angle_deg = 30.0
-[insertion]
-speed = 0.002
-target_depth = 0.03
-start_delay = 0.3
-[tracker]
-kind = "ncc"
-[clock]
-mode = "realtime"
-cycles_per_frame = 2
-duration = 12.0
-[drives]
-transport = "canopen"
-interface = "udp_multicast"
-channel = "{bus.channel}"
-port = {bus.port}
-mock_process = true
-"""
+    text = short_scenario("realtime-short", tracker="ncc", video=None,
+                          clock={"mode": "realtime", "cycles_per_frame": 2},
+                          drives=multicast_drives(multicast_bus, mock_process=True))
     path = tmp_path / "realtime.toml"
     path.write_text(text)
     out = tmp_path / "run"

@@ -6,32 +6,11 @@ from needle.config import loads_toml
 from needle.perception.shipped import DEFAULT_MODEL
 from needle.scenarios.run.runner import run_scenario
 from needle.scenarios.schema import Scenario
+from scenario_builder import short_scenario
 
-SHORT = """
-name = "shipped-model"
-seed = 5
-[world]
-medium = "phantom"
-case = "in_plane_moving"
-insertion_angle_deg = 30.0
-curvature = 0.5
-axial_loss = 0.03
-[insertion]
-speed = 0.002
-target_depth = 0.03
-start_delay = 0.3
-hold = 0.3
-[tracker]
-kind = "mambaxctrack"
-[clock]
-duration = 15.0
-[output]
-video = false
-[[injections]]
-kind = "tip_invisible"
-t = 3.0
-duration = 0.7
-"""
+SHORT = short_scenario("shipped-model", seed=5, tracker="mambaxctrack", duration=15.0,
+                       world={"curvature": 0.5, "axial_loss": 0.03}, insertion={"hold": 0.3},
+                       extra='[[injections]]\nkind = "tip_invisible"\nt = 3.0\nduration = 0.7\n')
 
 
 def test_the_shipped_model_closes_the_loop(tmp_path):

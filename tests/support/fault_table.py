@@ -1,7 +1,7 @@
 """Print the fault matrix with the detection time and the needle's stopping distance measured in
 simulation, one short closed-loop run per row (the runs test_fault_matrix.py checks).
 
-    python tests/reliability/fault_table.py [--json]
+    python tests/support/fault_table.py [--json]
 
 Detection time = time of the first event reporting the fault (a Fault with the row's code, or the
 mode change to TRACKING_LOST for tracking faults) minus the injection time; the loop sees an
@@ -14,14 +14,13 @@ advance past where it was at the last observation that told the truth (ground tr
 within 2 mm of the true tip, tip in the beam), the time from that observation to the named stop
 (or, where the needle is only held, to the hold), and what rejected the wrong observations.
 
-    python tests/reliability/fault_table.py [--json] [--only KIND,KIND]"""
+    python tests/support/fault_table.py [--json] [--only KIND,KIND]"""
 import json
 import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matrix import ROWS, run_row  # noqa: E402
+from matrix import ROWS, run_row
 
 
 def main(argv) -> int:

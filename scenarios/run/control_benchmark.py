@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass(frozen=True)
 class _Sample:
-    """An encoder sample (the fields control reads from drivers.types.EncoderSample)."""
+    """An encoder sample (the fields control reads from needle.types.EncoderSample)."""
 
     t: float
     axis: str
