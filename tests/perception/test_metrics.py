@@ -1,4 +1,4 @@
-"""Metric functions against hand-computed cases (pysot conventions, DESIGN.md §5)."""
+"""Metric functions against hand-computed cases (pysot conventions, docs/ARCHITECTURE.md, "Formats")."""
 import numpy as np
 import pytest
 
