@@ -37,3 +37,15 @@ class MockFault(str, Enum):
 
 
 ENCODER_JUMP_M = 0.005   # m the reported position jumps by (ENCODER_JUMP)
+Faults = dict[MockFault, dict]      # a drive's injected faults: kind -> {"cycles", "side", "at", "position"}
+SYNC_COUNTED = (MockFault.DROP_TPDO, MockFault.DELAY_TPDO, MockFault.DROP_RPDO)   # last `cycles` SYNCs
+
+
+def count_down(faults: Faults) -> None:
+    """One SYNC has passed: the SYNC-counted faults that have run their cycles are gone."""
+    for kind in SYNC_COUNTED:
+        entry = faults.get(kind)
+        if entry is not None:
+            entry["cycles"] -= 1
+            if entry["cycles"] <= 0:
+                del faults[kind]
