@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import casadi as ca
 import numpy as np
@@ -243,6 +243,12 @@ class NeedleProbeMPC:
 
     def reset_warm_start(self) -> None:
         self._warm = None
+
+    def wrap_solver(self, wrap: Callable[[Any], Any]) -> None:
+        """Replace the QP solver with `wrap(solver)`: something called like the casadi solver (keyword
+        arguments in, a solution dict out; `stats()`) that can stand between every solve and the
+        solver, e.g. a fault injection that makes it fail. A RuntimeError it raises is a failed solve."""
+        self._solver = wrap(self._solver)
 
     def _emit(self, event: Event) -> None:
         if self.on_event is not None:

@@ -29,7 +29,7 @@ from needle.drivers.can.axis import Cia402Axis
 from needle.drivers.can.clock import WallClock, is_simulated
 from needle.drivers.can.config import StageBusConfig
 from needle.drivers.can.errors import DriveError, MotionRefused
-from needle.drivers.can.message_screen import SDO_REQUEST_BASE, FrameScreen
+from needle.drivers.can.message_screen import SDO_REQUEST_BASE, MessageScreen
 from needle.drivers.can.watchdog import HeartbeatWatchdog
 from needle.types import EncoderSample
 from needle.events import Event, Fault, Severity
@@ -49,7 +49,7 @@ class StageBus:
         self._lock = threading.RLock()           # send path + fault latch
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = 0.1   # receive-thread poll: bounds how long close() waits
-        self.screen = FrameScreen()          # malformed / foreign frames -> events (see frame_screen)
+        self.screen = MessageScreen()          # malformed / foreign frames -> events (see message_screen)
         self.network.listeners.append(self.screen)
         bus = self.config.bus
         try:
@@ -74,9 +74,9 @@ class StageBus:
         self.first_fault_time: Optional[float] = None
         self.stopped_time: Optional[float] = None
         self.bus_error: Optional[str] = None     # why the interface stopped sending, once it has
-        # sim clock: wall seconds to wait for a cycle's TPDOs (a fault injection that drops them
-        # lowers it, so a simulated burst costs no wall time)
-        self.pdo_wait = self.config.pdo_wait
+        # sim clock: wall seconds to wait for a cycle's TPDOs (shortened while TPDOs are known to be
+        # lost, so that a simulated burst costs no wall time)
+        self._pdo_wait = self.config.pdo_wait
 
     # --- life cycle --------------------------------------------------------------------------
     def start(self) -> None:
@@ -148,6 +148,21 @@ class StageBus:
     def __exit__(self, *exc):
         self.close()
 
+    # --- the sim clock's wait for TPDOs ---------------------------------------------------------
+    @property
+    def pdo_wait(self) -> float:
+        """Sim clock: wall seconds a cycle waits for its TPDOs (config.pdo_wait unless shortened)."""
+        return self._pdo_wait
+
+    def shorten_pdo_wait(self, seconds: float) -> None:
+        """Wait at most `seconds` for a cycle's TPDOs until `restore_pdo_wait()`: for a stretch in
+        which some are known not to come (a fault injection's loss or delay burst), so that each
+        such cycle does not wait the full config.pdo_wait. Never lengthens the wait."""
+        self._pdo_wait = min(self._pdo_wait, seconds)
+
+    def restore_pdo_wait(self) -> None:
+        self._pdo_wait = self.config.pdo_wait
+
     # --- the control cycle ---------------------------------------------------------------------
     def cycle(self) -> dict[str, EncoderSample]:
         if not self.started:
@@ -166,7 +181,7 @@ class StageBus:
             except can.CanError as exc:
                 self._on_bus_error(exc, now)
         if self.simulated and self.bus_error is None:
-            deadline = time.monotonic() + self.pdo_wait
+            deadline = time.monotonic() + self._pdo_wait
             for axis in self.axes.values():
                 axis.wait_for(counter, deadline - time.monotonic())
         samples: dict[str, EncoderSample] = {}

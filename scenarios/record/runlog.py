@@ -4,6 +4,10 @@ Crash safety: messages go into compressed chunks that are closed and written to 
 `flush()` (the runner flushes each control cycle or at a fixed wall-clock interval, and fsyncs
 at a slower rate). A process killed with SIGKILL therefore leaves a file whose every flushed chunk
 reads back; `read_run_log` reads such a truncated file up to its last complete record.
+
+The log writes through `RunLog.storage` (a `LogStorage`, the file as the MCAP writer sees it), so
+that a storage which refuses writes can be simulated without reaching into the writer:
+`storage.fail_with(errno.ENOSPC)` makes the disk full from then on.
 """
 from __future__ import annotations
 
@@ -33,6 +37,41 @@ LOG_NAME = "log.mcap"
 
 class LogStorageError(UserError):
     """The log cannot be written (disk full, read-only, removed): the run must stop safely."""
+
+
+class LogStorage:
+    """The run log's open file, as the MCAP writer and the log use it (write, flush, tell, fileno,
+    close). Once `fail_with` is called, every write and flush raises as the OS does when the disk
+    is full or read-only; what was written before stays in the file, and closing still closes it."""
+
+    def __init__(self, file):
+        self._file = file
+        self._refusal: tuple[int, str] | None = None
+
+    def fail_with(self, code: int, message: str | None = None) -> None:
+        """From now on refuse writes and flushes with OSError(`code`, `message`) (default: the OS's text)."""
+        self._refusal = (code, message if message is not None else os.strerror(code))
+
+    def _refuse(self) -> None:
+        if self._refusal is not None:
+            raise OSError(*self._refusal)
+
+    def write(self, data) -> int:
+        self._refuse()
+        return self._file.write(data)
+
+    def flush(self) -> None:
+        self._refuse()
+        self._file.flush()
+
+    def tell(self) -> int:
+        return self._file.tell()
+
+    def fileno(self) -> int:
+        return self._file.fileno()
+
+    def close(self) -> None:
+        self._file.close()
 
 
 class LogRecord(NamedTuple):
@@ -71,10 +110,10 @@ class RunLog:
         if self.path.exists():
             raise UserError(f"{self.path}: a log already exists there (runs never overwrite each other)")
         try:
-            self._file = open(self.path, "xb")
+            self.storage = LogStorage(open(self.path, "xb"))
         except OSError as exc:
             raise LogStorageError(f"{self.path}: cannot create the run log ({exc.strerror})") from None
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+        self._writer = Writer(self.storage, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         self._channels: dict[str, int] = {}
         self._schema_id = 0
         self._sequence = 0
@@ -122,7 +161,7 @@ class RunLog:
             self._writer.flush()
             now = time.monotonic()
             if now - self._last_fsync >= self._fsync_interval and not self._syncing.is_set():
-                # fsync can block for tens of ms: it runs beside the control loop, one at a time (a killed
+                # fsync can block for a long while: it runs beside the control loop, one at a time (a killed
                 # process loses nothing the OS already has; fsync only guards against power loss)
                 self._last_fsync = now
                 self._syncing.set()
@@ -132,7 +171,7 @@ class RunLog:
 
     def _fsync(self) -> None:
         try:
-            os.fsync(self._file.fileno())
+            os.fsync(self.storage.fileno())
         except (OSError, ValueError):   # closed meanwhile, or the disk failed: the next write reports it
             pass
         finally:
@@ -147,10 +186,10 @@ class RunLog:
         try:
             try:
                 self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                self.storage.flush()
+                os.fsync(self.storage.fileno())
             finally:
-                self._file.close()      # flushes what is buffered: on a full disk this raises too
+                self.storage.close()    # flushes what is buffered: on a full disk this raises too
         except OSError as exc:
             raise LogStorageError(f"{self.path}: finishing the run log failed ({exc.strerror or exc})") from None
 

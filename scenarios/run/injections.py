@@ -16,7 +16,8 @@ normal inputs (docs/fault_matrix.md has the whole table: fault -> detection -> r
   an interface that stops sending (python-can raises CanError: bus-off);
 - the control computer: the QP solver fails (`mpc_failure`), a control step overruns its period
   (`step_overrun`: the drives get no new setpoints meanwhile);
-- the run log's storage: the disk fills up or turns unwritable (the OS refuses the writes);
+- the run log's storage: the disk fills up or turns unwritable (the OS refuses the writes;
+  the run log's storage shim, `RunLog.storage`, refuses them here);
 - the operator: a stop request.
 `t` is when it starts; `duration` how long it lasts (0: a one-off event, or until the end of the
 run for the drive faults that latch). `axis` names the drive for drive faults.
@@ -44,6 +45,7 @@ BUS_KINDS = {"can_bus_off"}
 SAMPLE_KINDS = {"encoder_clock_backwards"}
 CONTROL_KINDS = {"mpc_failure", "step_overrun"}
 STORAGE_KINDS = {"log_storage_full": errno.ENOSPC, "log_unwritable": errno.EROFS}
+_STORAGE_TEXT = {errno.ENOSPC: "no space left on device", errno.EROFS: "read-only file system"}
 OPERATOR_KINDS = {"operator_stop"}
 CAN_ONLY = set(DRIVE_KINDS) | BUS_KINDS
 SUPPORTED = (WORLD_KINDS | FRAME_KINDS | TRACKER_KINDS | SAMPLE_KINDS | set(DRIVE_KINDS) | BUS_KINDS | CONTROL_KINDS
@@ -69,7 +71,6 @@ class InjectionPlan:
         self._last_frame: Frame | None = None
         self._rng = np.random.default_rng(12345)
         self._bursts: list[float] = []          # end times of CAN bursts in progress
-        self._normal_pdo_wait: float | None = None
         self._fixed_box = None                  # tracker_fixed_point: the box it is stuck on
 
     def _active(self, kinds, t: float):
@@ -111,10 +112,11 @@ class InjectionPlan:
 
     def attach(self, run) -> None:
         """Hooks that must sit inside components: the MPC's QP solver."""
-        windows = [i for i in self.injections if i.kind == "mpc_failure"]
-        if windows:
-            mpc = run.loop.mpc
-            mpc._solver = _FailingSolver(mpc._solver, lambda: bool(self._active({"mpc_failure"}, run.clock.now())))
+        if any(i.kind == "mpc_failure" for i in self.injections):
+            def failing() -> bool:
+                return bool(self._active({"mpc_failure"}, run.clock.now()))
+
+            run.loop.mpc.wrap_solver(lambda solver: _FailingSolver(solver, failing))
 
     # ------------------------------------------------------------- per drive cycle
     def each_cycle(self, run) -> None:
@@ -129,22 +131,21 @@ class InjectionPlan:
         for _ in self._due(BUS_KINDS, t):
             _break_interface(run.stages)
         for injection in self._due(set(STORAGE_KINDS), t):
-            log = run.recorder.log
-            log._writer._Writer__stream = _FailingStream(log._writer._Writer__stream, STORAGE_KINDS[injection.kind])
+            code = STORAGE_KINDS[injection.kind]
+            run.recorder.log.storage.fail_with(code, f"{errno.errorcode[code]}: {_STORAGE_TEXT[code]} (injected)")
         self._end_bursts(run, t)
 
     def _start_burst(self, run, until: float) -> None:
+        """Sim clock: the master need not wait its full pdo_wait for TPDOs the burst holds back."""
         bus = getattr(run.stages, "bus", None)
         if bus is None or not bus.simulated:
             return
-        if self._normal_pdo_wait is None:
-            self._normal_pdo_wait = bus.pdo_wait
-        bus.pdo_wait = min(bus.pdo_wait, BURST_PDO_WAIT)
+        bus.shorten_pdo_wait(BURST_PDO_WAIT)
         self._bursts.append(until + 2 * run.scenario.drive_cycle)
 
     def _end_bursts(self, run, t: float) -> None:
         if self._bursts and all(t >= end for end in self._bursts):
-            run.stages.bus.pdo_wait = self._normal_pdo_wait
+            run.stages.bus.restore_pdo_wait()
             self._bursts.clear()
 
     def operator_stop_due(self, t: float) -> bool:
@@ -255,26 +256,6 @@ class _FailingSolver:
 
     def stats(self):
         return self._solver.stats()
-
-
-class _FailingStream:
-    """The log file as seen by the MCAP writer, once the storage refuses writes (disk full, read-only)."""
-
-    def __init__(self, stream, code: int):
-        self._stream = stream
-        self._code = code
-
-    def write(self, data):
-        raise OSError(self._code, f"{errno.errorcode[self._code]}: {_STORAGE_TEXT[self._code]} (injected)")
-
-    def flush(self):
-        raise OSError(self._code, f"{errno.errorcode[self._code]}: {_STORAGE_TEXT[self._code]} (injected)")
-
-    def __getattr__(self, name):
-        return getattr(self._stream, name)
-
-
-_STORAGE_TEXT = {errno.ENOSPC: "no space left on device", errno.EROFS: "read-only file system"}
 
 
 def _break_interface(stages) -> None:

@@ -2,12 +2,11 @@
 
 One frame period is `cycles_per_frame` drive cycles (commands out, SYNC, encoder samples in, the
 world steps) and one image: the scanner renders it, the tracker runs on it, the observation
-reaches the estimator after its latency, and the control layer plans the next frame period (sim
-clock: after the period's last drive cycle; real time: the work is spread over its first two).
+reaches the estimator after its latency, and the control layer plans the next frame period.
 
-Clocks: `sim` advances a simulation clock by exactly one drive cycle per cycle (deterministic for a
-seed; the tracker's latency is the scenario's modelled value); `realtime` paces every cycle on the
-monotonic wall clock and uses measured latencies, counting every cycle that misses its deadline.
+This module is the wiring and the cycle. What depends on the clock (`sim` or `realtime`: pacing,
+which cycles acquire and plan, inline or background tracking, overrun detection) is the run's clock
+policy, chosen once at set-up (scenarios/run/clock_policy.py; docs/ARCHITECTURE.md, Clocks).
 
 Every input the control layer receives and every decision it makes goes into the run log as it
 happens (the `control/*` topics), so `needle replay` can feed the same inputs to a fresh control
@@ -15,7 +14,6 @@ layer and check that it decides the same. Ground truth (`truth/*`) is logged for
 """
 from __future__ import annotations
 
-import gc
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -39,6 +37,7 @@ from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault, Severity
 from needle.geometry import box_around
 from needle.scenarios.run.bench_calibration import needle_calibration
+from needle.scenarios.run.clock_policy import ClockPolicy, RealtimeClockPolicy, SimClockPolicy
 from needle.scenarios.run.control_setup import BenchKnowledge, control_config_for
 from needle.perception.backends.background import BackgroundTracker, TrackerFailed, TrackerProcess
 from needle.scenarios.run.frame_check import FrameCheck
@@ -52,7 +51,8 @@ from needle.scenarios.run.stop_signals import deferred, raise_if_stopped, uninte
 from needle.scenarios.run.tracker_choice import build_tracker
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
-STEP_OVERRUN_PERIODS = 2.0   # real time: a control step (estimate + MPC + checks) longer than this many frame periods faults
+
+
 def bench_knowledge(scenario: Scenario, world: World, imaging: ImagingModel, insert: bool = True) -> BenchKnowledge:
     """What the simulated bench tells the controller: the needle calibration (registration with the
     scenario's stated errors, refined by a tracked calibration insertion on a twin of the bench), the
@@ -120,12 +120,12 @@ class ClosedLoopRun:
         self.scenario = scenario
         self.out = Path(out)
         self.progress = progress
-        self.realtime = scenario.clock.mode == "realtime"
         # the needle calibration (its calibration insertion is tracked as in the run) comes first: the
         # run's clock starts after it
         checked = check_scenario(scenario, calibrate=scenario.control_defaults)
         self.calibration = checked.calibration
-        self.clock = WallClock(origin=time.monotonic()) if self.realtime else SimClock()
+        self.policy = self._clock_policy()
+        self.clock = self.policy.clock
         self.injections = InjectionPlan(scenario.injections)
         self.world = World(checked.world_config, seed=scenario.seed)
         self.control_config = checked.control_config
@@ -147,32 +147,35 @@ class ClosedLoopRun:
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
         self.tracker = self._tracker()
         self._tracker_failed = False
-        # which drive cycle of the frame period acquires the image and which one plans: on the sim clock
-        # both come after the last cycle; in real time the frame's work is spread over the first two
-        # cycles (rendering and planning ~3 ms each), so that no 11 ms cycle carries all of it
-        cycles = scenario.clock.cycles_per_frame
-        self._acquire_slot = 0 if self.realtime else cycles - 1
-        self._plan_slot = min(1, cycles - 1) if self.realtime else cycles - 1
-        self._latest_observation = None
-        self._cycle_origin = 0.0        # real time: when cycle 0 was due (set as the loop starts)
-        self._world_synced = 0.0        # real time: run-clock time the world was last stepped to
+        self._latest_observation = None    # background tracker: the last one it finished
         self.pending: list = []            # observations on their way to the estimator (arrival, obs)
         self.cycle_index = 0
-        self._plan_compute = 0.0           # s the last control step took (real time: overrun check)
+        self._plan_compute = 0.0           # s the last control step took (the policy's overrun check)
         self.injections.attach(self)
 
     # ---------------------------------------------------------------- wiring
+    def _clock_policy(self) -> ClockPolicy:
+        """Sim clock or real time, decided here once; the clock (and the sleep that paces a real-time
+        run) is built with the rest of the wiring."""
+        clock = self.scenario.clock
+        if clock.mode == "realtime":
+            return RealtimeClockPolicy(WallClock(origin=time.monotonic()), clock.cycles_per_frame,
+                                       self.scenario.frame_period, restamp_frames=self.scenario.source.kind == "sim",
+                                       sleep=time.sleep)
+        return SimClockPolicy(clock.cycles_per_frame, SimClock())
+
     def _stages(self):
         drives = self.scenario.drives
         if drives.transport == "direct":
             return DirectStages(self.world, self.clock, on_event=self._on_event)
-        config = stage_bus_config(drives, self.scenario.drive_cycle, self.control_config.limits, simulated=not self.realtime)
+        config = stage_bus_config(drives, self.scenario.drive_cycle, self.control_config.limits,
+                                  simulated=self.policy.simulated)
         return CanStages(self.world, self.clock, config, drives.mocks, on_event=self._on_event,
                          mock_process=drives.mock_process)
 
     def _tracker(self):
         section = self.scenario.tracker
-        if not self.realtime:
+        if not self.policy.background_tracker:
             return build_tracker(section, self.world, self.imaging, self.scenario.seed)
         if section.kind == "simulated":      # reads the world's ground truth: stays in this process
             return BackgroundTracker(build_tracker(section, self.world, self.imaging, self.scenario.seed), self.clock)
@@ -210,12 +213,7 @@ class ClosedLoopRun:
         cycles = scenario.clock.cycles_per_frame
         dt = scenario.drive_cycle
         end_reason = "duration"
-        if self.realtime:
-            # what was built (world, tracker process, configs) lives for the whole run: keep it out of the
-            # collector's full passes, which take ~40 ms, and collect now, before the drives' heartbeats
-            # are supervised (a long pass holds the interpreter lock the CAN receive thread needs)
-            gc.collect()
-            gc.freeze()
+        self.policy.hold_collector()
         try:
             self.stages.start()
             self._drive_cycle(commands=(), dt=0.0)            # first encoder samples
@@ -228,9 +226,7 @@ class ClosedLoopRun:
             started = False
             reached_at: Optional[float] = None
             stopped_at: Optional[float] = None
-            # real time: cycle deadlines count from here, not from the start-up (drives, tracker warm-up)
-            self._cycle_origin = self.clock.now() - (self.cycle_index - 1) * dt   # first one due in one cycle
-            self._world_synced = self.clock.now()
+            self.policy.start_schedule(self.cycle_index, dt)
             with deferred():             # a stop signal is acted on between drive cycles
                 while True:
                     t = self.clock.now()
@@ -239,20 +235,21 @@ class ClosedLoopRun:
                         started = True
                     for k in range(cycles):
                         raise_if_stopped()
-                        due = self._sync_due(dt) + dt      # when the drives are to reach these setpoints
+                        # when the drives are to reach these setpoints: a cycle after this one's SYNC
+                        due = self.policy.sync_due(self.cycle_index, dt) + dt
                         commands = self.loop.cycle(due)
                         self.recorder.journal("cycle", due, {"commands": commands}, sent=self.stages.sends_commands)
                         self._drive_cycle(commands, dt)
                         self.injections.each_cycle(self)
-                        if k == self._acquire_slot:
+                        if k == self.policy.acquire_slot:
                             frame, observation, truth = self._frame()
-                        if k == self._plan_slot:
+                        if k == self.policy.plan_slot:
                             step = self._plan(frame, observation, truth)
                     t = self.clock.now()
                     stall = self.injections.stall_due(t)
                     if stall > 0:
                         self._stall(stall, dt)
-                    elif self.realtime and self._plan_compute > STEP_OVERRUN_PERIODS * scenario.frame_period:
+                    elif self.policy.overran(self._plan_compute):
                         self._overrun(t, self._plan_compute)
                     t = self.clock.now()
                     if self.injections.operator_stop_due(t):
@@ -283,13 +280,12 @@ class ClosedLoopRun:
             raise
         finally:
             with uninterrupted():                 # a second signal does not cut the run's end short
-                if self.realtime:
-                    gc.unfreeze()
+                self.policy.release_collector()
                 self.stages.close()
                 self.source.close()
                 if self.igtl is not None:
                     self.igtl.close()
-                if self.realtime:
+                if self.policy.background_tracker:
                     self.tracker.close()
                 metrics = self.recorder.close(end_reason)
         return RunResult(self.out, metrics, end_reason, self.recorder.events)
@@ -318,12 +314,9 @@ class ClosedLoopRun:
         self.recorder.journal("target", frame.t_acquired, {"point": [float(v) for v in point]})
 
     def _acquire(self):
-        """The next image. In real time it is stamped with the run clock at acquisition (the simulated
-        scanner's own stamp is the world's time, which only matches the wall clock while no cycle overruns)."""
+        """The next image, stamped as the clock policy has it."""
         frame = self.source.read()
-        if frame is not None and self.realtime and self.scenario.source.kind == "sim":
-            frame = replace(frame, t_acquired=self.clock.now())
-        return frame
+        return None if frame is None else self.policy.stamp(frame)
 
     def _request(self, trigger: Trigger, t: float) -> None:
         self.loop.request(trigger)
@@ -334,32 +327,27 @@ class ClosedLoopRun:
         slept = 0.0
         for command in commands:
             self.stages.command(command)
-        if dt > 0 and self.realtime:
-            # the setpoints are ready: the SYNC goes out at its deadline and the cycle's other work
-            # (frame, plan) follows it. Sent after that work, SYNCs come a varying few ms late, and a
-            # CSP drive that interpolates over the communication period on its own clock catches up
-            # after every early one, faster than the setpoints move
-            slept = self._wait_for(self._cycle_origin + self.cycle_index * dt)
+        if dt > 0:
+            # the setpoints are ready: the SYNC goes out when the policy has the cycle due
+            slept = self.policy.wait_for_cycle(self.cycle_index, dt, self._record_cycle_deadline)
         samples = self.injections.filter_samples(self, self.stages.cycle())
         if dt > 0:
-            if self.realtime:
-                # the bench moves in real time: the world advances by the wall time that really passed
-                now = self.clock.now()
-                self.world.step(max(0.0, now - self._world_synced))
-                self._world_synced = now
-                self.stages.after_step()
-            else:
-                self.world.step(dt)
-                self.stages.after_step()
-                self.clock.advance(dt)
+            self.policy.pass_cycle(dt, self._step_plant)
         self.cycle_index += 1
         for sample in samples.values():
             self.loop.add_encoder(sample, now=self.clock.now())
             self.recorder.journal("encoder", sample.t, sample)
         self.recorder.cycle_time(time.perf_counter() - started - slept)
-        if self.realtime:
+        if self.policy.background_tracker:
             self._collect_observation()
         self._deliver(self.clock.now())
+
+    def _record_cycle_deadline(self, slack: float, t: float) -> None:
+        self.recorder.deadline("drive_cycle", slack, t)
+
+    def _step_plant(self, seconds: float) -> None:
+        self.world.step(seconds)
+        self.stages.after_step()
 
     def _collect_observation(self) -> None:
         if self._tracker_failed:
@@ -382,29 +370,8 @@ class ClosedLoopRun:
         self._on_event(Fault(self.clock.now(), "scenarios.tracker", "TRACKER_FAILED", str(error),
                              reaction="quick stop of every axis"))
 
-    def _sync_due(self, dt: float) -> float:
-        """When the coming cycle's SYNC goes out: in real time at its deadline (now, if that has passed)."""
-        now = self.clock.now()
-        return max(now, self._cycle_origin + self.cycle_index * dt) if self.realtime else now
-
-    def _wait_for(self, deadline: float) -> float:
-        """Sleep until the next drive cycle is due; the seconds slept (a late cycle is counted). The
-        schedule moves with a cycle that starts late, so that the next SYNC still comes a full period
-        after this one: never a run of early SYNCs to catch up, after which a CSP drive that
-        interpolates on its own clock would move faster than the setpoints."""
-        now = self.clock.now()
-        remaining = deadline - now
-        self.recorder.deadline("drive_cycle", remaining, now)
-        slept = 0.0
-        if remaining > 0:
-            started = time.perf_counter()
-            time.sleep(remaining)
-            slept = time.perf_counter() - started
-        self._cycle_origin += max(0.0, self.clock.now() - deadline)
-        return slept
-
     def _track(self, frame):
-        if self.realtime:
+        if self.policy.background_tracker:
             # the tracker works off this thread; its observation is collected by a later drive cycle
             if not self._tracker_failed:
                 try:
@@ -412,11 +379,11 @@ class ClosedLoopRun:
                 except (TrackerFailed, OSError) as exc:
                     self._tracker_failure(exc)
             return self._latest_observation
+        # inline (sim clock): the observation reaches the estimator after the scenario's modelled latency
         started = time.perf_counter()
         observation = self.injections.filter_observation(self, self.tracker.observe(frame), frame)
         compute = time.perf_counter() - started
-        latency = compute if self.realtime else self.scenario.tracker.latency
-        observation = replace(observation, latency=float(latency))
+        observation = replace(observation, latency=float(self.scenario.tracker.latency))
         self.recorder.timing("tracker", compute)
         self.pending.append(observation)
         self._deliver(self.clock.now())

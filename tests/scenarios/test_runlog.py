@@ -1,4 +1,5 @@
 """The append-only MCAP run log: round trip, crash (SIGKILL) safety, no overwrite, unwritable storage."""
+import errno
 import os
 import signal
 import subprocess
@@ -91,12 +92,14 @@ def test_unwritable_location_is_a_storage_error(tmp_path):
         RunLog(tmp_path / "not_a_folder" / "log.mcap")
 
 
-def test_full_disk_is_a_storage_error(tmp_path):
-    if not os.path.exists("/dev/full"):
-        pytest.skip("no /dev/full")
+def test_full_disk_is_a_storage_error_and_keeps_what_was_flushed(tmp_path):
     log = RunLog(tmp_path / "log.mcap")
-    log._file = open("/dev/full", "wb", buffering=0)   # simulate the disk filling up mid-run
-    log._writer._Writer__stream = log._file
-    with pytest.raises(LogStorageError, match="writing the run log failed"):
-        log.write("tick", 0.0, {"i": 0})
+    log.write("tick", 0.0, {"i": 0})
+    log.flush()
+    log.storage.fail_with(errno.ENOSPC)     # the disk fills up mid-run
+    log.write("tick", 0.1, {"i": 1})        # buffered in the open chunk: nothing reaches the file yet
+    with pytest.raises(LogStorageError, match="writing the run log failed .*No space left on device"):
         log.flush()
+    with pytest.raises(LogStorageError, match="finishing the run log failed"):
+        log.close()
+    assert [r.payload for r in read_run_log(tmp_path / "log.mcap") if r.topic == "tick"] == [{"i": 0}]
