@@ -123,7 +123,8 @@ def main(args: argparse.Namespace) -> int:
                              "the later runs were not started\n")
             return 128 + stop.signum
     scenario = apply_overrides(load_scenario(args.scenario), args)
-    from needle.scenarios.run.runner import check_scenario, run_scenario
+    from needle.scenarios.run.checks import check_scenario
+    from needle.scenarios.run.runner import run_scenario
 
     checked = check_scenario(scenario)          # before any folder is made
     if args.check:

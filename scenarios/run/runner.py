@@ -16,92 +16,37 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
 
-from needle.errors import ConfigError
-from needle.control.calibration import NeedleCalibration
-from needle.control.config import ControlConfig
 from needle.control.controller import ControlLoop
 from needle.control.kinematics import ImagingModel
-from needle.control.reachability import check_reachable
 from needle.control.supervisor import Mode, Trigger
-from needle.types import TrackingStatus
 from needle.drivers.can.clock import SimClock, WallClock
 from needle.drivers.igtl.run_stream import RunStream
 from needle.drivers.sim.world import World
-from needle.drivers.us_source.config import open_source
-from needle.events import Event, Fault, Severity
-from needle.geometry import box_around
-from needle.scenarios.run.bench_calibration import needle_calibration
-from needle.scenarios.run.clock_policy import ClockPolicy, RealtimeClockPolicy, SimClockPolicy
-from needle.scenarios.run.control_setup import BenchKnowledge, control_config_for
-from needle.perception.backends.background import BackgroundTracker, TrackerFailed, TrackerProcess
-from needle.scenarios.run.frame_check import FrameCheck
-from needle.scenarios.run.injections import InjectionPlan
-from needle.scenarios.record.recorder import RunRecorder
-from needle.scenarios.schema import Scenario
-from needle.scenarios.run.target_tracking import TissueTarget
 from needle.drivers.stages.canopen import CanStages, stage_bus_config
 from needle.drivers.stages.direct import DirectStages
+from needle.drivers.us_source.config import open_source
+from needle.events import Event, Fault
+from needle.geometry import box_around
+from needle.perception.backends.background import BackgroundTracker, TrackerProcess
+from needle.scenarios.record.recorder import RunRecorder
+from needle.scenarios.run.checks import check_scenario
+from needle.scenarios.run.clock_policy import ClockPolicy, RealtimeClockPolicy, SimClockPolicy
+from needle.scenarios.run.frame_check import FrameCheck
+from needle.scenarios.run.injections import InjectionPlan
 from needle.scenarios.run.stop_signals import deferred, raise_if_stopped, uninterrupted
+from needle.scenarios.run.target_tracking import TissueTarget
 from needle.scenarios.run.tracker_choice import build_tracker
+from needle.scenarios.run.tracker_feed import TrackerFeed
+from needle.scenarios.schema import Scenario
+from needle.types import TrackingStatus
 
 SETTLE_AFTER_STOP = 1.0   # s the run goes on after a quick stop, to record the axes coming to rest
-
-
-def bench_knowledge(scenario: Scenario, world: World, imaging: ImagingModel, insert: bool = True) -> BenchKnowledge:
-    """What the simulated bench tells the controller: the needle calibration (registration with the
-    scenario's stated errors, refined by a tracked calibration insertion on a twin of the bench), the
-    probe's beam width and contact depth, and the target point as marked in the first image (the
-    scenario places it on the nominal path; it is a point of the tissue)."""
-    target = world.entry + scenario.insertion.target_depth * world.direction + np.asarray(scenario.insertion.target_offset)
-    return BenchKnowledge(calibration=needle_calibration(scenario, world, imaging, insert=insert),
-                          slice_thickness=2.0 * scenario.world.beam_half_width,
-                          probe_contact_z=float(scenario.world.probe_start[2]),
-                          target=tuple(float(v) for v in target),
-                          static_probe=scenario.world.case == "in_plane_static")
-
-
-@dataclass(frozen=True)
-class CheckedScenario:
-    """What a scenario resolves to before anything runs: its world and control settings."""
-
-    scenario: Scenario
-    world_config: object
-    control_config: ControlConfig
-    calibration: Optional[NeedleCalibration] = None
-
-    def summary(self) -> str:
-        from needle.control.reachability import Workspace
-        workspace = Workspace(self.control_config)
-        return (f"{self.scenario.name}: OK: the target needs {workspace.target_depth() * 1e3:.1f} mm of insertion "
-                f"(depth limit {workspace.depth_limit() * 1e3:.1f} mm), its path stays in the probe's workspace, "
-                f"insertion {self.scenario.insertion.speed * 1e3:g} mm/s, {len(self.scenario.injections)} injection(s) "
-                f"inside the run's {self.scenario.clock.duration:g} s")
-
-
-def check_scenario(scenario: Scenario, calibrate: bool = False) -> CheckedScenario:
-    """Everything that can be known before a run, checked without running (and without touching any
-    folder): injections (kinds, transport, inside the run), the control settings the runner derives,
-    and whether the target can be reached and followed. Each problem is one ConfigError line.
-    `calibrate`: run the calibration insertion (a run does; a check uses the registration alone)."""
-    plan = InjectionPlan(scenario.injections)
-    plan.check_transport(scenario.drives.transport)
-    plan.check_times(scenario.clock.duration)
-    world_config = plan.apply_to_world(scenario.world)
-    world = World(world_config, seed=scenario.seed)
-    imaging = ImagingModel.from_config(scenario.control.probe, world.geometry)
-    bench = bench_knowledge(scenario, world, imaging, insert=calibrate)
-    config = control_config_for(scenario, bench)
-    target_key = ("insertion.target_depth / insertion.target_offset" if scenario.control_defaults
-                  else "control.supervisor.target")
-    check_reachable(config, world.geometry, scenario.world.initial_depth, f"scenario {scenario.name}", target_key,
-                    prefix="control.")
-    return CheckedScenario(scenario, world_config, config, bench.calibration)
 
 
 @dataclass
@@ -146,9 +91,10 @@ class ClosedLoopRun:
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
         self.tracker = self._tracker()
-        self._tracker_failed = False
-        self._latest_observation = None    # background tracker: the last one it finished
-        self.pending: list = []            # observations on their way to the estimator (arrival, obs)
+        self.feed = TrackerFeed(self.tracker, background=self.policy.background_tracker,
+                                latency=scenario.tracker.latency, clock=self.clock, loop=self.loop,
+                                recorder=self.recorder, on_event=self._on_event,
+                                filter_observation=lambda obs, frame: self.injections.filter_observation(self, obs, frame))
         self.cycle_index = 0
         self._plan_compute = 0.0           # s the last control step took (the policy's overrun check)
         self.injections.attach(self)
@@ -219,7 +165,7 @@ class ClosedLoopRun:
             self._drive_cycle(commands=(), dt=0.0)            # first encoder samples
             frame = self._acquire()
             truth = self.world.ground_truth()
-            self.tracker.init(frame, truth.box)                # the operator marks the tip once
+            self.feed.init(frame, truth.box)                   # the operator marks the tip once
             self.recorder.journal("init", frame.t_acquired, {"box": truth.box})
             self._follow_target(frame)
             step = self._plan(frame, observation=None, truth=truth)
@@ -285,8 +231,7 @@ class ClosedLoopRun:
                 self.source.close()
                 if self.igtl is not None:
                     self.igtl.close()
-                if self.policy.background_tracker:
-                    self.tracker.close()
+                self.feed.close()
                 metrics = self.recorder.close(end_reason)
         return RunResult(self.out, metrics, end_reason, self.recorder.events)
 
@@ -301,7 +246,7 @@ class ClosedLoopRun:
             self.loop.add_frame(frame.t_acquired, now=self.clock.now())
             self.recorder.journal("frame", frame.t_acquired, {})
             self._follow_target(frame)
-            observation = self._track(frame)
+            observation = self.feed.track(frame)
         return frame, observation, truth
 
     def _follow_target(self, frame) -> None:
@@ -338,9 +283,7 @@ class ClosedLoopRun:
             self.loop.add_encoder(sample, now=self.clock.now())
             self.recorder.journal("encoder", sample.t, sample)
         self.recorder.cycle_time(time.perf_counter() - started - slept)
-        if self.policy.background_tracker:
-            self._collect_observation()
-        self._deliver(self.clock.now())
+        self.feed.after_cycle(self.clock.now())
 
     def _record_cycle_deadline(self, slack: float, t: float) -> None:
         self.recorder.deadline("drive_cycle", slack, t)
@@ -348,56 +291,6 @@ class ClosedLoopRun:
     def _step_plant(self, seconds: float) -> None:
         self.world.step(seconds)
         self.stages.after_step()
-
-    def _collect_observation(self) -> None:
-        if self._tracker_failed:
-            return
-        try:
-            finished = self.tracker.poll()
-        except (TrackerFailed, OSError) as exc:
-            self._tracker_failure(exc)
-            return
-        if finished is None:
-            return
-        observation = self.injections.filter_observation(self, finished.observation, finished.frame)
-        self.recorder.timing("tracker", finished.compute_s)
-        self.pending.append(observation)
-        self._latest_observation = observation
-
-    def _tracker_failure(self, error: Exception) -> None:
-        """The real-time tracker raised or its process ended: no more frames go to it, and the run stops."""
-        self._tracker_failed = True
-        self._on_event(Fault(self.clock.now(), "scenarios.tracker", "TRACKER_FAILED", str(error),
-                             reaction="quick stop of every axis"))
-
-    def _track(self, frame):
-        if self.policy.background_tracker:
-            # the tracker works off this thread; its observation is collected by a later drive cycle
-            if not self._tracker_failed:
-                try:
-                    self.tracker.submit(frame)
-                except (TrackerFailed, OSError) as exc:
-                    self._tracker_failure(exc)
-            return self._latest_observation
-        # inline (sim clock): the observation reaches the estimator after the scenario's modelled latency
-        started = time.perf_counter()
-        observation = self.injections.filter_observation(self, self.tracker.observe(frame), frame)
-        compute = time.perf_counter() - started
-        observation = replace(observation, latency=float(self.scenario.tracker.latency))
-        self.recorder.timing("tracker", compute)
-        self.pending.append(observation)
-        self._deliver(self.clock.now())
-        return observation
-
-    def _deliver(self, now: float) -> None:
-        due = [o for o in self.pending if o.t_arrival <= now + 1e-12]
-        if not due:
-            return
-        self.pending = [o for o in self.pending if o.t_arrival > now + 1e-12]
-        for observation in due:
-            result = self.loop.add_observation(observation, now=observation.t_arrival)
-            self.recorder.journal("observation", observation.t_arrival, observation)
-            self.recorder.observation(observation, result)
 
     def _plan(self, frame, observation, truth):
         t = self.clock.now()
@@ -417,7 +310,7 @@ class ClosedLoopRun:
             u, v = self.imaging.world_to_pixel(step.estimate.tip_position, pose)
             if math.isfinite(u) and math.isfinite(v):
                 box = box_around(u, v, *truth.box[2:])
-                self.tracker.recentre(box)
+                self.feed.recentre(box)
         if self.progress is not None:
             self.progress({"t": t, "mode": step.mode.value, "depth_mm": 1e3 * self.world.axes["needle"].position,
                            "remaining_mm": 1e3 * step.remaining,

@@ -214,7 +214,7 @@ def table(rows: list[dict]) -> str:
 def checked(name: str) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
     """The suite's runs, each validated and checked as `needle run --check` does (nothing runs, no
     folder is made); the first problem is a ConfigError that names the run."""
-    from needle.scenarios.run.runner import check_scenario
+    from needle.scenarios.run.checks import check_scenario
 
     path = find_suite(name)
     suite, scenarios = expand(path)

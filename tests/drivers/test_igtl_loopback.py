@@ -12,6 +12,7 @@ from needle.drivers.igtl import IgtlServerConfig, PlusLikeServer, TipPublisher
 from needle.types import Frame
 from needle.drivers.us_source import IgtlSourceConfig, OpenIGTLinkSource
 from needle.geometry import ImageGeometry, ProbePose
+from waiting import wait_for
 
 
 def _frame(k: int) -> Frame:
@@ -21,14 +22,6 @@ def _frame(k: int) -> Frame:
                  probe_pose=ProbePose(0.001 * k, 0.002, 0.003))
 
 
-def _wait(predicate, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.01)
-    return predicate()
 
 
 def _stream_codes(source):
@@ -74,7 +67,7 @@ def test_tip_publisher_reaches_a_pyigtl_client():
         assert publisher.server.host == "127.0.0.1"
         client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=publisher.port)
         try:
-            assert _wait(lambda: publisher.connected)
+            assert wait_for(lambda: publisher.connected)
             publisher.publish_tip([0.01, -0.002, 0.045], "tracking", direction=[0.0, 0.5, 0.866])
             transform = client.wait_for_message("NeedleTipToReference", timeout=5)
             status = client.wait_for_message("TrackingStatus", timeout=5)

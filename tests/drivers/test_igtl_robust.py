@@ -20,18 +20,11 @@ from needle.drivers.igtl import IgtlServerConfig, PlusLikeServer, TipPublisher
 from needle.drivers.igtl.latest_server import LatestMessageServer
 from needle.drivers.igtl.receiver import HEADER
 from needle.drivers.us_source import IgtlSourceConfig, OpenIGTLinkSource
+from waiting import wait_for
 
 DEVICE = "Image_Reference"
 
 
-def _wait(predicate, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.01)
-    return predicate()
 
 
 def _free_port() -> int:
@@ -104,7 +97,7 @@ def test_plus_restart_client_reconnects_with_back_off_and_reports_stall_and_resu
         plus.server.send_message(_image(1), wait=True)
         assert _read_frame(source) is not None
         plus.close()                                   # PLUS goes away
-        assert _wait(lambda: (source.read(0.05), not source.connected)[1])
+        assert wait_for(lambda: (source.read(0.05), not source.connected)[1])
         attempts_before, cpu_before, t_before = source.receiver.attempts, time.process_time(), time.monotonic()
         outage = 1.5
         end = time.monotonic() + outage
@@ -330,12 +323,12 @@ def test_tip_server_serves_several_clients_and_a_late_one_gets_only_the_latest()
     publisher = TipPublisher(IgtlServerConfig(port=0))
     first = RawClient(publisher.port)
     try:
-        assert _wait(lambda: publisher.server.client_count == 1)
+        assert wait_for(lambda: publisher.server.client_count == 1)
         for k in range(50):
             publisher.publish_tip([0.001 * k, 0.0, 0.0], "tracking")
         late = RawClient(publisher.port)
-        assert _wait(lambda: publisher.server.client_count == 2)
-        assert _wait(lambda: len(late.messages) >= 2)
+        assert wait_for(lambda: publisher.server.client_count == 2)
+        assert wait_for(lambda: len(late.messages) >= 2)
         time.sleep(0.2)
         assert sorted(late.devices()) == ["NeedleTipToReference", "TrackingStatus"]   # no backlog
         transform = pyigtl.TransformMessage()
@@ -343,7 +336,7 @@ def test_tip_server_serves_several_clients_and_a_late_one_gets_only_the_latest()
                           "timestamp": 0.0, "body_size": 48}, late.messages[late.devices().index("NeedleTipToReference")][2])
         assert transform.matrix[0, 3] == pytest.approx(49.0)        # mm: the newest tip
         publisher.publish_tip([0.1, 0.0, 0.0], "lost")
-        assert _wait(lambda: late.devices().count("TrackingStatus") == 2 and first.devices()[-1] == "TrackingStatus")
+        assert wait_for(lambda: late.devices().count("TrackingStatus") == 2 and first.devices()[-1] == "TrackingStatus")
         assert first.devices().count("NeedleTipToReference") >= 2    # the first client got it all too
     finally:
         first.close()
@@ -355,15 +348,15 @@ def test_a_client_that_stops_reading_is_dropped_and_the_others_keep_receiving():
     stuck = RawClient(server.port, read=False)
     reader = RawClient(server.port)
     try:
-        assert _wait(lambda: server.client_count == 2)
+        assert wait_for(lambda: server.client_count == 2)
         for k in range(40):       # more than socket buffers hold; newest per device
             blob = pyigtl.ImageMessage(np.full((1, 1000, 2000), k, np.uint8), device_name=f"Big{k % 4}").pack()
             server.publish(f"Big{k % 4}", blob)
             time.sleep(0.02)
-        assert _wait(lambda: server.client_count == 1, timeout=5.0)
+        assert wait_for(lambda: server.client_count == 1, timeout=5.0)
         assert server.dropped and "idle_timeout" in server.dropped[0][1]
         server.publish("Small", pyigtl.StringMessage("x", device_name="Small").pack())
-        assert _wait(lambda: "Small" in reader.devices(), timeout=5.0)
+        assert wait_for(lambda: "Small" in reader.devices(), timeout=5.0)
     finally:
         stuck.close()
         reader.close()

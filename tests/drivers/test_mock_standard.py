@@ -13,9 +13,14 @@ from needle.drivers.can import cia402 as ds
 from needle.drivers.can.config import DEFAULT_EDS, AxisConfig, BusConfig
 from needle.drivers.mock import MockFault, MockRig
 from needle.drivers.sim.axis import AxisState, StageAxis
+from waiting import wait_for
 
 NODE = 5
 
+
+
+def _wait(condition, timeout=2.0):
+    return wait_for(condition, timeout)
 
 class PlainMaster:
     """A mock drive (sim clock: it advances at each SYNC) and a canopen master on one virtual bus."""
@@ -63,11 +68,6 @@ def plain(channel):
         m.close()
 
 
-def _wait(condition, timeout=2.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and not condition():
-        time.sleep(0.01)
-    return condition()
 
 
 def test_sdo_controlword_runs_the_state_machine_in_pre_operational(plain):

@@ -2,12 +2,10 @@
 input and the problem, and nothing already recorded is lost. Cases already covered elsewhere are
 listed in docs/fault_matrix.md and not repeated here. Property-based (hypothesis) where the input
 has a structure to vary."""
-import json
 import pickle
 import re
 import socket
 import struct
-import sys
 import threading
 import time
 from pathlib import Path
@@ -28,6 +26,7 @@ from needle.scenarios.schema import Scenario, load_scenario
 
 from fuzzing import SETTINGS
 from matrix import BASE
+from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -177,11 +176,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait(condition, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and not condition():
-        time.sleep(0.02)
-    return condition()
 
 
 def test_igtl_wrong_type_and_bad_images_are_rejected_then_good_ones_pass():
@@ -192,7 +186,7 @@ def test_igtl_wrong_type_and_bad_images_are_rejected_then_good_ones_pass():
     server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
     source = OpenIGTLinkSource(IgtlSourceConfig(port=port, read_timeout=0.5))
     try:
-        assert _wait(server.is_connected)
+        assert wait_for(server.is_connected)
         bad = [pyigtl.StringMessage("not an image", device_name="Image_Reference"),
                pyigtl.TransformMessage(np.eye(4), device_name="Image_Reference"),
                pyigtl.ImageMessage(np.zeros((1, 1, 1), np.uint8), device_name="Image_Reference"),

@@ -5,7 +5,6 @@ a traceback, hang or silently pass are pinned below as examples (PINNED). Every 
 (ncc tracker, tiny datasets, `run --check`), so the whole file runs in tens of seconds."""
 import os
 import shutil
-import sys
 import tempfile
 import threading
 from pathlib import Path

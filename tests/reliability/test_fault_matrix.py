@@ -7,7 +7,6 @@ the run ends in the row's designed safe state (QUICK_STOP: every axis at rest; t
 the needle held while the probe may search); what was logged before the fault is intact; and
 `needle replay` reproduces the run's decisions from its log."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -10,7 +10,6 @@ from __future__ import annotations
 import errno
 import json
 import pathlib
-import sys
 from pathlib import Path
 
 import pytest

@@ -94,7 +94,7 @@ def test_default_folders_made_in_the_same_second_differ(tmp_path, monkeypatch):
 def test_a_second_recorder_in_a_claimed_folder_is_refused_and_writes_nothing(tmp_path):
     from needle.drivers.sim.world import World
     from needle.scenarios.record.recorder import RunRecorder
-    from needle.scenarios.run.runner import check_scenario
+    from needle.scenarios.run.checks import check_scenario
     from needle.scenarios.schema import load_scenario
 
     scenario = load_scenario(_scenario(tmp_path))

@@ -12,7 +12,8 @@ import pytest
 from needle.cli import main
 from needle.control.config import INSERTION_SPEED_MAX, INSERTION_SPEED_MIN, SupervisorConfig
 from needle.errors import ConfigError
-from needle.scenarios.run.runner import check_scenario, run_scenario
+from needle.scenarios.run.checks import check_scenario
+from needle.scenarios.run.runner import run_scenario
 from needle.scenarios.schema import SCENARIO_DIR, InsertionConfig, load_scenario
 from needle.scenarios.run.suite import SUITE_DIR, expand
 
