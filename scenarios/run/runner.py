@@ -32,7 +32,6 @@ from needle.drivers.stages.canopen import CanStages, stage_bus_config
 from needle.drivers.stages.direct import DirectStages
 from needle.drivers.us_source.config import open_source
 from needle.events import Event, Fault
-from needle.geometry import box_around
 from needle.perception.backends.background import BackgroundTracker, TrackerProcess
 from needle.scenarios.record.recorder import RunRecorder
 from needle.scenarios.run.checks import check_scenario
@@ -309,8 +308,7 @@ class ClosedLoopRun:
             pose = self.world.probe_pose() if frame.probe_pose is None else frame.probe_pose
             u, v = self.imaging.world_to_pixel(step.estimate.tip_position, pose)
             if math.isfinite(u) and math.isfinite(v):
-                box = box_around(u, v, *truth.box[2:])
-                self.feed.recentre(box)
+                self.feed.recentre(u, v)
         if self.progress is not None:
             self.progress({"t": t, "mode": step.mode.value, "depth_mm": 1e3 * self.world.axes["needle"].position,
                            "remaining_mm": 1e3 * step.remaining,

@@ -11,6 +11,7 @@ from dataclasses import replace
 from typing import Callable
 
 from needle.events import Event, Fault
+from needle.geometry import box_around
 from needle.perception.backends.background import TrackerFailed
 
 ARRIVAL_TOLERANCE = 1e-12    # s: an observation due now is delivered now, whatever the float rounding
@@ -30,12 +31,16 @@ class TrackerFeed:
         self.failed = False
         self.latest = None                    # background: the last observation it finished
         self.pending: list = []               # observations on their way to the estimator
+        self.box_size: tuple[float, float] | None = None    # set by init
 
     def init(self, frame, box) -> None:
+        """The operator marks the tip once; that box's size is the tracker's box size from then on."""
+        self.box_size = (float(box[2]), float(box[3]))
         self.tracker.init(frame, box)
 
-    def recentre(self, box) -> None:
-        self.tracker.recentre(box)
+    def recentre(self, u: float, v: float) -> None:
+        """Move the tracker's search to (u, v) px (where the estimate predicts the tip), same box size."""
+        self.tracker.recentre(box_around(u, v, *self.box_size))
 
     def track(self, frame):
         """The frame's observation (inline), or the last finished one (background)."""
