@@ -66,7 +66,9 @@ def _fexp_overload(x):
     if x == types.float32:
         def impl(x):
             x = min(max(x, _EXP_LO), _EXP_HI)
-            k = math.floor(x * _LOG2E + np.float32(0.5))
+            # np.floor stays float32; math.floor would return an int64, and int64 <-> float32
+            # conversions keep LLVM from vectorising the loop around this call
+            k = np.floor(x * _LOG2E + np.float32(0.5))
             r = x - k * _LN2_HI - k * _LN2_LO
             p = np.float32(1.9875691500e-4)
             p = p * r + np.float32(1.3981999507e-3)
@@ -75,7 +77,7 @@ def _fexp_overload(x):
             p = p * r + np.float32(1.6666665459e-1)
             p = p * r + np.float32(5.0000001201e-1)
             p = p * r * r + r + np.float32(1.0)
-            scale = _int_bits_to_float32((np.int64(k) + 127) << 23)
+            scale = _int_bits_to_float32((np.int32(k) + np.int32(127)) << np.int32(23))
             return p * scale
         return impl
     if x == types.float64:
