@@ -163,6 +163,15 @@ class StageBus:
     def restore_pdo_wait(self) -> None:
         self._pdo_wait = self.config.pdo_wait
 
+    # --- fault injection ------------------------------------------------------------------------
+    def simulate_bus_off(self) -> None:
+        """The interface goes bus-off, as a CAN controller does after too many transmit errors: from
+        now on every send raises python-can's CanOperationError, the way a real interface reports it."""
+        def refuse(msg, timeout=None):
+            raise can.CanOperationError("Transmit buffer full: the controller is bus-off")
+
+        self.network.bus.send = refuse
+
     # --- the control cycle ---------------------------------------------------------------------
     def cycle(self) -> dict[str, EncoderSample]:
         if not self.started:

@@ -72,14 +72,6 @@ class MockDrive:
     def fault_code(self, code: int) -> None:
         self.supervision.fault_code = code
 
-    # the profile position target and the value reads, under the names the driver tests look at
-    @property
-    def _pp_target(self) -> Optional[float]:
-        return self.motion.pp_target
-
-    def _param(self, index: int, subindex: int = 0) -> int:
-        return self.od.get(index, subindex)
-
     def _note(self, what: str) -> None:
         self.log.append((self.t, what))
 

@@ -260,15 +260,7 @@ class _FailingSolver:
 
 def _break_interface(stages) -> None:
     """The master's CAN interface goes bus-off: python-can raises CanError on every send."""
-    import can
-
     bus = getattr(stages, "bus", None)
     if bus is None:
         raise ValueError("can_bus_off needs drives.transport = 'canopen'")
-    interface = bus.network.bus
-
-    def refuse(msg, timeout=None):
-        raise can.CanOperationError("Transmit buffer full: the controller is bus-off")
-
-    interface.send = refuse
-
+    bus.simulate_bus_off()

@@ -155,7 +155,7 @@ def test_profile_position_takes_the_latest_setpoint_when_updated_every_cycle(ben
         b.bus.set_target("probe_y", target)
         b.step(1)
     b.step(1)   # the last one was pending behind the edge
-    assert b.rig.drives["probe_y"]._pp_target == pytest.approx(0.003)
+    assert b.rig.drives["probe_y"].motion.pp_target == pytest.approx(0.003)
 
 
 def test_duplicate_node_ids_are_a_config_error():

@@ -79,4 +79,4 @@ def test_a_late_mock_drive_latches_its_encoder_at_the_sync_edge():
     for age, expected in ((0.0, 0.010), (0.005, 0.010 - 0.002 * 0.005), (1.0, 0.010 - 0.002 * MAX_SYNC_AGE)):
         drive._sync_age = min(age, MAX_SYNC_AGE)
         drive._send_tpdos(1)
-        assert drive._param(ds.POSITION_ACTUAL) == drive.config.to_counts(expected)
+        assert drive.od.get(ds.POSITION_ACTUAL) == drive.config.to_counts(expected)

@@ -179,7 +179,7 @@ def test_wrong_length_rpdo_is_not_applied_gets_emcy_and_tpdos_continue(bench):
     b.bus.enable()
     before = b.step(2)[-1]
     drive = b.rig.drives["needle"]
-    target = drive._param(ds.TARGET_POSITION)
+    target = drive.od.get(ds.TARGET_POSITION)
     intruder = can.Bus(interface="virtual", channel=b.config.bus.channel)
     try:
         intruder.send(can.Message(arbitration_id=0x200 + b.config.axis("needle").node_id,
@@ -190,8 +190,8 @@ def test_wrong_length_rpdo_is_not_applied_gets_emcy_and_tpdos_continue(bench):
     samples = b.step(5)
     emcy = [f for f in b.bus.faults() if f.code == "EMCY"]
     assert emcy and emcy[0].data["emcy_code"] == 0x8210
-    assert drive._param(ds.TARGET_POSITION) in (target, b.bus.axes["needle"]._target_counts)
-    assert drive._param(ds.TARGET_POSITION) != 0x1234
+    assert drive.od.get(ds.TARGET_POSITION) in (target, b.bus.axes["needle"]._target_counts)
+    assert drive.od.get(ds.TARGET_POSITION) != 0x1234
     assert len(samples[-1]) == 4 and all(not s.status & s.status.STALE for s in samples[-1].values())
     assert samples[-1]["needle"].position == pytest.approx(before["needle"].position, abs=1e-4)
 
