@@ -100,7 +100,7 @@ class CanStages:
 
     def command(self, command) -> None:
         # after a fault or a quick stop the drives refuse setpoints until reset: send none
-        if not self.bus.faulted and not self.stopped:
+        if self.sends_commands:
             self.bus.command(command)
 
     def cycle(self) -> dict[str, EncoderSample]:

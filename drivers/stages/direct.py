@@ -27,7 +27,7 @@ class DirectStages:
         return not self.stopped
 
     def command(self, command) -> None:
-        if not self.stopped:
+        if self.sends_commands:
             self.world.axes[command.axis].command(command.position, command.velocity)
 
     def cycle(self) -> dict[str, EncoderSample]:

@@ -11,7 +11,7 @@ import numpy as np
 from needle.control.calibration import NeedleCalibration
 from needle.control.config import ControlConfig
 from needle.control.kinematics import ImagingModel
-from needle.control.reachability import check_reachable
+from needle.control.reachability import Workspace, check_reachable
 from needle.drivers.sim.world import World
 from needle.scenarios.run.bench_calibration import needle_calibration
 from needle.scenarios.run.control_setup import BenchKnowledge, control_config_for
@@ -42,7 +42,6 @@ class CheckedScenario:
     calibration: Optional[NeedleCalibration] = None
 
     def summary(self) -> str:
-        from needle.control.reachability import Workspace
         workspace = Workspace(self.control_config)
         return (f"{self.scenario.name}: OK: the target needs {workspace.target_depth() * 1e3:.1f} mm of insertion "
                 f"(depth limit {workspace.depth_limit() * 1e3:.1f} mm), its path stays in the probe's workspace, "

@@ -89,8 +89,7 @@ class ClosedLoopRun:
         self.igtl = None if scenario.igtl is None else RunStream(scenario.igtl, self.control_config.needle.direction)
         self.stages = self._stages()
         self.source = open_source(scenario.source, world=self.world, clock=self.clock, on_event=self._on_event)
-        self.tracker = self._tracker()
-        self.feed = TrackerFeed(self.tracker, background=self.policy.background_tracker,
+        self.feed = TrackerFeed(self._tracker(), background=self.policy.background_tracker,
                                 latency=scenario.tracker.latency, clock=self.clock, loop=self.loop,
                                 recorder=self.recorder, on_event=self._on_event,
                                 filter_observation=lambda obs, frame: self.injections.filter_observation(self, obs, frame))

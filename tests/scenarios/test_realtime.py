@@ -167,7 +167,7 @@ def test_a_tracker_process_that_dies_stops_the_run_with_a_fault(tmp_path):
 
     def progress(state):
         if state["t"] > 2.0 and not killed:
-            run.tracker._child.process.kill()
+            run.feed.tracker._child.process.kill()
             killed.append(state["t"])
 
     run = ClosedLoopRun(scenario, out, progress=progress)
