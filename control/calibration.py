@@ -12,6 +12,12 @@ of the axis and its in-plane intercept, and the elevation component of the direc
 the registration's. The tissue's axial lag (the tip's cut length follows the stage depth through a
 first-order lag, see control.kinematics.AxialLag) shows as the tip going on after the stage stops: its
 time constant is the one whose lag-filtered stage depth explains the tracked tip best.
+
+Stick-slip (friction holds the tip while the stage goes on, then the tissue gives and the tip jumps)
+shows as a sawtooth of the tracked tip about that line, along the axis: the tip falls behind by up to
+one slip, then catches up. Its height, less the tracker's own along-axis scatter, is the deficit
+the controller must allow before it reads a tip that has stopped moving as a false lock
+(`NeedleCalibration.stick_slip`; scenarios/run/control_setup.py turns it into the budgets).
 """
 from __future__ import annotations
 
@@ -37,6 +43,11 @@ LINE_RESIDUAL_LIMIT = 0.6e-3
 HEADING_SIGMAS = 3.0
 MIN_DIRECTION_SIGMA_DEG = 0.5
 BEND_ALLOWANCE_DEG = 5.0
+# The sawtooth's height is read between these quantiles of the along-axis residual (robust to a few
+# frames locked elsewhere; a uniform sawtooth of height S spans 0.96 S between them), less this many
+# along-axis tracker sigmas (what Gaussian scatter alone spans between the same quantiles).
+SLIP_QUANTILES = (0.02, 0.98)
+SLIP_NOISE_SIGMAS = 4.1
 
 
 @dataclass(frozen=True)
@@ -77,11 +88,13 @@ class NeedleCalibration:
     samples: int = 0                      # tracked frames the insertion fitted
     residual_rms: float | None = None     # m, in-plane residual of the fit
     notes: tuple[str, ...] = field(default_factory=tuple)
+    stick_slip: float | None = None       # m, the largest stick-slip deficit the insertion saw (None: not measured)
 
     def as_dict(self) -> dict:
         return {"method": self.method, "entry_point_mm": [1e3 * v for v in self.entry_point],
                 "direction": list(self.direction), "lag_time_s": self.lag_time, "samples": self.samples,
                 "residual_rms_mm": None if self.residual_rms is None else 1e3 * self.residual_rms,
+                "stick_slip_mm": None if self.stick_slip is None else 1e3 * self.stick_slip,
                 "notes": list(self.notes)}
 
 
@@ -186,8 +199,26 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
                          f"calibration insertion: its heading is {turn:.1f} deg from the registration's (> {limit:.1f} "
                          f"deg: {HEADING_SIGMAS:g} times its stated error plus {BEND_ALLOWANCE_DEG:g} deg of bending): the "
                          "registration and the lag prior are used")
+    slip = stick_slip_deficit(record, cut, points)
     return NeedleCalibration(tuple(float(v) for v in entry), tuple(float(v) for v in direction), tau, "insertion",
-                             samples=int(len(record.tip_t)), residual_rms=rms, notes=tuple(notes))
+                             samples=int(len(record.tip_t)), residual_rms=rms, notes=tuple(notes), stick_slip=slip)
+
+
+def stick_slip_deficit(record: CalibrationInsertion, cut: np.ndarray, points: np.ndarray) -> float:
+    """The height of the tracked tip's sawtooth along the axis, m (0: a smooth insertion).
+
+    `cut`: the lag-filtered stage depth at the tracked frames, `points`: their in-plane tip positions.
+    The along-axis residual about the fitted line p = a + b cut, in units of cut length, spans the
+    slips; its spread over the last quarter of the frames (the dwell, where the tip stands still)
+    is the tracker's own. A tracker whose scatter is as large as the slips reads less than them (its
+    noise is subtracted): the budgets then stay the configured ones, the safe side."""
+    a, b, _ = _fit_in_plane(cut, points)
+    length = max(float(np.linalg.norm(b)), 1e-12)
+    along = (points - (a + np.outer(cut, b))) @ (b / length) / length
+    tail = along[-max(len(along) // 4, 5):]
+    sigma = 1.4826 * float(np.median(np.abs(tail - np.median(tail))))
+    lo, hi = np.quantile(along, SLIP_QUANTILES)
+    return max(0.0, float(hi - lo) - SLIP_NOISE_SIGMAS * sigma)
 
 
 def _rest_scatter(record: CalibrationInsertion) -> float:

@@ -166,7 +166,14 @@ class SupervisorConfig(StrictModel):
     search_timeout: float = Field(10.0, gt=0, description="search this long, then fault, s")
     blind_advance: float = Field(1e-3, ge=0,
                                  description="the needle advances at most this far past the depth the last confirmed "
-                                             "tip observation accounts for; then it stops and the probe searches, m")
+                                             "tip observation accounts for; then it stops and the probe searches, m "
+                                             "(the runner raises it to the stick-slip the calibration insertion "
+                                             "measured, up to blind_advance_max)")
+    blind_advance_max: float = Field(3e-3, ge=0,
+                                     description="the most a measured stick-slip may raise blind_advance and "
+                                                 "plausibility.slip_allowance to: a tip that stays put over more "
+                                                 "stage travel than this is read as a false lock, whatever the "
+                                                 "tissue, m")
     follow_margin: float = Field(0.5, ge=0, lt=1,
                                  description="the tip counts as followable while the probe can bring it within this "
                                              "fraction of the slice half-width of the imaging plane (and inside the "

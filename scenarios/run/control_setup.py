@@ -18,6 +18,9 @@ from needle.control.config import ControlConfig
 from needle.errors import ConfigError
 
 ENCODER_TIMEOUT_CYCLES = 3   # drive cycles an encoder sample may age before the safety layer faults
+# The run's slips may be larger than the few the calibration insertion saw (a 5 mm stroke holds two or
+# three): the budgets allow this multiple of the largest one measured.
+STICK_SLIP_MARGIN = 1.5
 
 # Control keys the runner fills from the bench and [insertion] while control_defaults = true, and
 # where each comes from: a scenario that sets one of them under [control] is refused (it would be
@@ -92,6 +95,31 @@ def control_config_for(scenario, bench: BenchKnowledge) -> ControlConfig:
     # an encoder sample is stale after a few drive cycles, not after a fixed time: at a slow drive rate
     # the latest sample is a whole cycle old by design (at least the configured limit)
     data["safety"]["encoder_timeout"] = max(config.safety.encoder_timeout, ENCODER_TIMEOUT_CYCLES * drive_cycle)
+    _allow_stick_slip(data, config, bench.calibration)
     if bench.static_probe and "lateral" not in config.mpc.weights.model_fields_set:
         data["mpc"]["weights"]["lateral"] = 0.0      # the paper's static case: the probe stays put laterally
     return validate(ControlConfig, data, source=f"scenario {scenario.name} [control]")
+
+
+def stick_slip_budget(config: ControlConfig, calibration: NeedleCalibration) -> float | None:
+    """The blind-advance budget and slip allowance a measured stick-slip asks for, m (None: nothing
+    measured, or no more than the configured values allow already). Friction holds the tip while the
+    stage goes on until the tissue gives: with a budget below the slip the needle stops on a tip that is
+    only stuck, waits, and the tissue never gives (TIP_UNCONFIRMED). The cap keeps a real false lock
+    (a tracker stuck on the shaft) from spending more than blind_advance_max."""
+    if not calibration.stick_slip:
+        return None
+    wanted = min(STICK_SLIP_MARGIN * calibration.stick_slip, config.supervisor.blind_advance_max)
+    if wanted <= max(config.supervisor.blind_advance, config.plausibility.slip_allowance):
+        return None
+    return wanted
+
+
+def _allow_stick_slip(data: dict, config: ControlConfig, calibration: NeedleCalibration) -> None:
+    """Raise (never lower) the supervisor's blind-advance budget and the plausibility check's slip
+    allowance to what the measured stick-slip asks for; the safety layer reads the same budget."""
+    wanted = stick_slip_budget(config, calibration)
+    if wanted is None:
+        return
+    data["supervisor"]["blind_advance"] = max(config.supervisor.blind_advance, wanted)
+    data["plausibility"]["slip_allowance"] = max(config.plausibility.slip_allowance, wanted)

@@ -65,22 +65,49 @@ def test_too_few_tracked_frames_leave_the_registration_and_say_so():
     assert fitted.direction == from_registration(reg, 0.25).direction
 
 
-def test_stick_slip_steps_leave_the_lag_unidentified_but_keep_the_heading():
-    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
-    record = _insertion(true_d, [-0.06, 0.0, 0.03], tau=0.4, stroke=5e-3, dwell=1.0)
-    # the tip held by friction until the tissue gives, then jumping 2 mm at once to the lagged path
-    cut = (record.tip_world - [-0.06, 0.0, 0.03]) @ true_d
+def _stick_slip(record, direction, entry, slip, noise=0.0, seed=0):
+    """The record's tip held by friction until the tissue gives, then jumping `slip` at once to the
+    lagged path."""
+    cut = (record.tip_world - entry) @ direction
     stepped, stuck = [], cut[0]
     for value in cut:
-        stuck = value if value - stuck >= 2e-3 else stuck
+        stuck = value if value - stuck >= slip else stuck
         stepped.append(stuck)
-    steps = CalibrationInsertion(record.encoder_t, record.encoder_depth, record.tip_t,
-                                 np.array([-0.06, 0.0, 0.03]) + np.outer(stepped, true_d))
-    fitted = fit_insertion(steps, Registration((-0.06, 0.0, 0.03), tuple(_tilted(true_d, 1.0, [-0.5, 0.0, 0.866]))),
+    tip = np.asarray(entry) + np.outer(stepped, direction)
+    tip += np.random.default_rng(seed).normal(scale=noise, size=tip.shape)
+    return CalibrationInsertion(record.encoder_t, record.encoder_depth, record.tip_t, tip)
+
+
+def test_stick_slip_steps_leave_the_lag_unidentified_but_keep_the_heading():
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    entry = np.array([-0.06, 0.0, 0.03])
+    record = _insertion(true_d, entry, tau=0.4, stroke=5e-3, dwell=1.0)
+    steps = _stick_slip(record, true_d, entry, 2e-3)
+    fitted = fit_insertion(steps, Registration(tuple(entry), tuple(_tilted(true_d, 1.0, [-0.5, 0.0, 0.866]))),
                            lag_prior=0.3)
     assert fitted.method == "insertion" and fitted.lag_time == 0.3
     assert "no first-order lag" in fitted.notes[0]
     assert math.degrees(math.acos(np.clip(np.dot(fitted.direction, true_d), -1, 1))) < 1.0
+
+
+@pytest.mark.parametrize("slip", [1.0e-3, 1.5e-3, 2.0e-3])
+def test_the_stick_slip_deficit_is_measured_from_the_sawtooth(slip):
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    entry = np.array([-0.06, 0.0, 0.03])
+    record = _insertion(true_d, entry, tau=0.4, stroke=5e-3, dwell=2.0)
+    steps = _stick_slip(record, true_d, entry, slip, noise=5e-5, seed=2)
+    fitted = fit_insertion(steps, Registration(tuple(entry), tuple(true_d)), lag_prior=0.3)
+    assert fitted.stick_slip == pytest.approx(slip, rel=0.25)
+    assert fitted.as_dict()["stick_slip_mm"] == pytest.approx(1e3 * fitted.stick_slip)
+
+
+def test_a_smooth_insertion_measures_no_stick_slip_beyond_the_trackers_scatter():
+    true_d = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    record = _insertion(true_d, [-0.06, 0.0, 0.03], tau=0.4, noise=1e-4, stroke=5e-3)
+    fitted = fit_insertion(record, Registration((-0.06, 0.0, 0.03), tuple(true_d)), lag_prior=0.3)
+    assert fitted.method == "insertion"
+    assert fitted.stick_slip < 1e-4          # 0.1 mm of tracker scatter is not read as a slip
+    assert from_registration(Registration((-0.06, 0.0, 0.03), tuple(true_d)), 0.3).stick_slip is None
 
 
 def test_points_that_are_not_the_tip_are_not_believed():

@@ -108,3 +108,23 @@ def test_registration_errors_have_the_stated_size():
     assert angle == pytest.approx(1.5, abs=1e-6)
     assert np.linalg.norm(np.asarray(reg.entry) - truth.entry) == pytest.approx(1e-3, rel=1e-6)
     assert truth.registration(1.5, 1e-3, seed=5).direction != reg.direction
+
+
+def test_the_stick_slip_is_measured_and_sets_the_blind_advance_budget():
+    """The tissue's stick-slip, seen by the calibration insertion, raises the blind-advance budget and the
+    slip allowance (a stuck tip must not read as a false lock), never lowers them, and never beyond the cap."""
+    scenario = load_scenario(None)
+    # a simulated tracker with the shipped tracker's in-domain scatter (~0.1 mm); at its default 1.5 px the
+    # sawtooth drowns in the noise and the budget stays the configured one (the safe side)
+    tracker = scenario.tracker.model_copy(update={"kind": "simulated", "simulated": scenario.tracker.simulated.model_copy(
+        update={"pixel_sigma": 0.4})})
+    scenario = scenario.model_copy(update={"tracker": tracker})
+    smooth, sticky = _calibrate(scenario, slip_step=0.0), _calibrate(scenario, slip_step=0.0015)
+    assert smooth.stick_slip < 0.3e-3 < 0.75e-3 < sticky.stick_slip < 2.25e-3   # the slips are 0.75-2.25 mm
+    defaults = scenario.control
+    assert control_config_for(scenario, _bench(smooth)).supervisor.blind_advance == defaults.supervisor.blind_advance
+    config = control_config_for(scenario, _bench(sticky))
+    assert config.supervisor.blind_advance == pytest.approx(1.5 * sticky.stick_slip)
+    assert config.plausibility.slip_allowance == config.supervisor.blind_advance
+    huge = NeedleCalibration(CALIBRATION.entry_point, CALIBRATION.direction, 0.4, "insertion", stick_slip=0.01)
+    assert control_config_for(scenario, _bench(huge)).supervisor.blind_advance == defaults.supervisor.blind_advance_max

@@ -39,12 +39,16 @@ def test_master_drives_mock_drive_process_and_world_follows(multicast_bus):
             world.axes["needle"].command(0.0)
 
         rig.drives["probe_x"].inject("heartbeat_stop")
+        # wait for the heartbeat fault itself: on a loaded machine another fault (a late TPDO) may come
+        # first, and the watchdog must still report the silent drive after it
         deadline = time.monotonic() + 3.0
-        while not bus.faulted and time.monotonic() < deadline:
+        while not any(f.code == "HEARTBEAT_LOST" for f in bus.faults()) and time.monotonic() < deadline:
             bus.cycle()
             time.sleep(config.cycle_period)
         assert bus.faulted
-        assert any(f.code == "HEARTBEAT_LOST" for f in bus.faults())
+        lost = [f for f in bus.faults() if f.code == "HEARTBEAT_LOST"]
+        assert lost, f"no HEARTBEAT_LOST within 3 s; faults: {[(f.code, f.message) for f in bus.faults()]}"
+        assert "probe_x" in lost[0].message
     finally:
         bus.close()
         rig.close()
