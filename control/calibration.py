@@ -26,6 +26,8 @@ from typing import Sequence
 
 import numpy as np
 
+from needle.control.plausibility import MIN_IN_IMAGE
+
 # Lag time constants tried, s (the fit is a 1-D search; 10 ms resolution is far below what the
 # tracker's noise lets a 2 s dwell resolve).
 LAG_GRID = np.round(np.arange(0.0, 2.0001, 0.01), 4)
@@ -119,10 +121,10 @@ def lag_filtered(t: np.ndarray, depth: np.ndarray, tau: float) -> np.ndarray:
     return out
 
 
-def _fit_in_plane(s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def _fit_in_plane(s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """Line p = a + b s through the in-plane components, robust to the tracker's outliers (a frame
     locked on something else): least squares, then again without the points beyond 3 robust sigmas.
-    (a, b, residual rms of the points kept)."""
+    (a, b, residual rms of the points kept, which points were kept)."""
     design = np.stack([np.ones_like(s), s], axis=1)
     keep = np.ones(len(s), dtype=bool)
     for _ in range(2):
@@ -137,7 +139,7 @@ def _fit_in_plane(s: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.nda
             break
     coeffs, *_ = np.linalg.lstsq(design[keep], points[keep], rcond=None)
     residual = points[keep] - design[keep] @ coeffs
-    return coeffs[0], coeffs[1], float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
+    return coeffs[0], coeffs[1], float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1)))), keep
 
 
 def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_prior: float,
@@ -156,7 +158,7 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
     best = None
     for tau in LAG_GRID:
         cut = np.interp(record.tip_t, record.encoder_t, lag_filtered(record.encoder_t, record.encoder_depth, tau))
-        a, b, rms = _fit_in_plane(cut, points)
+        a, b, rms, _ = _fit_in_plane(cut, points)
         if best is None or rms < best[0] - 1e-12:
             best = (rms, float(tau), a, b, cut)
     rms, tau, _, slope, cut = best
@@ -176,7 +178,7 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
                      f"motion is no first-order lag, the lag is not identified (prior {lag_prior:g} s)")
         tau = float(lag_prior)
         cut = np.interp(record.tip_t, record.encoder_t, lag_filtered(record.encoder_t, record.encoder_depth, tau))
-        _, slope, _ = _fit_in_plane(cut, points)
+        _, slope, _, _ = _fit_in_plane(cut, points)
     reg_direction = np.asarray(reg.direction)
     reg_entry = np.asarray(reg.entry_point)
     heading = slope / max(float(np.linalg.norm(slope)), 1e-12)
@@ -204,17 +206,21 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
                              samples=int(len(record.tip_t)), residual_rms=rms, notes=tuple(notes), stick_slip=slip)
 
 
-def stick_slip_deficit(record: CalibrationInsertion, cut: np.ndarray, points: np.ndarray) -> float:
-    """The height of the tracked tip's sawtooth along the axis, m (0: a smooth insertion).
+def stick_slip_deficit(record: CalibrationInsertion, cut: np.ndarray, points: np.ndarray) -> float | None:
+    """The height of the tracked tip's sawtooth along the axis, m (0: a smooth insertion; None: the image
+    cannot see the motion along the axis, a needle across the imaging plane).
 
     `cut`: the lag-filtered stage depth at the tracked frames, `points`: their in-plane tip positions.
     The along-axis residual about the fitted line p = a + b cut, in units of cut length, spans the
     slips; its spread over the last quarter of the frames (the dwell, where the tip stands still)
-    is the tracker's own. A tracker whose scatter is as large as the slips reads less than them (its
-    noise is subtracted): the budgets then stay the configured ones, the safe side."""
-    a, b, _ = _fit_in_plane(cut, points)
-    length = max(float(np.linalg.norm(b)), 1e-12)
-    along = (points - (a + np.outer(cut, b))) @ (b / length) / length
+    is the tracker's own. Only the points the line fit kept count (a frame locked elsewhere is no
+    slip). A tracker whose scatter is as large as the slips reads less than them (its noise is
+    subtracted): the budgets then stay the configured ones, the safe side."""
+    a, b, _, keep = _fit_in_plane(cut, points)
+    if float(b @ b) < MIN_IN_IMAGE:
+        return None      # the residual along the axis would be the tracker's scatter magnified
+    length = float(np.linalg.norm(b))
+    along = ((points - (a + np.outer(cut, b))) @ (b / length) / length)[keep]
     tail = along[-max(len(along) // 4, 5):]
     sigma = 1.4826 * float(np.median(np.abs(tail - np.median(tail))))
     lo, hi = np.quantile(along, SLIP_QUANTILES)

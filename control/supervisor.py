@@ -19,7 +19,10 @@ at its depth limit short of the target). Every mode change is an Event.
 Elevation: while inserting, the probe leads the tip by the elevation drift the estimator has seen
 (per metre of insertion) and dithers a little in elevation, so the tip's echo samples both flanks of
 the beam profile (control/elevation.py), except within the approach distance of the target; a search
-starts its sweep on the side the drift points to.
+starts its sweep on the side the drift points to, and as wide as the tip's elevation was uncertain while
+it was last tracked (SEARCH_START_SIGMAS of it, at most the slice half-width), widening with time: the
+needle stands still in SEARCH, so a tip tracked within 0.1 mm of the plane until it vanished is still
+there (an occluder, a shadow) and a sweep that starts a whole half-slice out only takes the beam off it.
 """
 from __future__ import annotations
 
@@ -39,6 +42,9 @@ from needle.control.reachability import Workspace
 from needle.types import StateEstimate, TrackingStatus
 
 SOURCE = "control.supervisor"
+# A search's first elevation sweep spans this many of the tip's elevation sigma while it was last
+# tracked (3: where the tip is with 99.7 % probability if the loss was not the elevation's).
+SEARCH_START_SIGMAS = 3.0
 
 
 class Mode(str, Enum):
@@ -147,6 +153,8 @@ class Supervisor:
         self._dither = echo_locates_tip(self.needle.direction, self.elevation)
         self._drift = 0.0          # the estimate's elevation drift per metre of insertion, m/m
         self._search_side = 1.0    # +1: the sweep goes to +y first
+        self._elevation_sigma: Optional[float] = None   # the tip's elevation 1-sigma while last tracked, m
+        self._search_start = config.probe.slice_thickness / 2.0   # elevation sweep amplitude at its start, m
         self.target = np.asarray(self.cfg.target, float)
         self.mode = Mode.IDLE
         self.on_event = on_event
@@ -177,6 +185,8 @@ class Supervisor:
         self._track_lag(t, stages)
         if estimate is not None:
             self._drift = float(estimate.elevation_drift)
+            if estimate.status is TrackingStatus.TRACKING:
+                self._elevation_sigma = float(estimate.sigma[1])
         for trigger in self._triggers(t, stages, estimate):
             self._fire(t, trigger)
         return self.intent(t, stages, estimate)
@@ -196,6 +206,9 @@ class Supervisor:
             self._lost_since = None
         if new is Mode.SEARCH:
             self._search_side = -1.0 if self._drift < 0.0 else 1.0
+            half_slice = self.config.probe.slice_thickness / 2.0
+            self._search_start = half_slice if self._elevation_sigma is None else \
+                min(half_slice, SEARCH_START_SIGMAS * self._elevation_sigma)
         self._emit(Event(t, SOURCE, "MODE_CHANGE", f"{old.value} -> {new.value} ({trigger.value})",
                          Severity.WARNING if new in (Mode.TRACKING_LOST, Mode.FAULT, Mode.QUICK_STOP)
                          else Severity.INFO, {"from": old.value, "to": new.value, "trigger": trigger.value}))
@@ -417,13 +430,13 @@ class Supervisor:
 
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
         """Sweep around the predicted tip: elevation back and forth (first to the side the drift points
-        to) with an amplitude that grows from the slice half-width to the configured maximum, lateral
-        at half that rate."""
+        to) with an amplitude that grows from the tip's elevation uncertainty when it was last tracked
+        (at most the slice half-width) to the configured maximum, lateral at half that rate."""
         amp_x, amp_y, _ = self.cfg.search_amplitude
         period = self.cfg.search_period
-        half_slice = self.config.probe.slice_thickness / 2.0
+        start = self._search_start
         growth = np.clip(tau / (2.0 * period), 0.0, 1.0)
-        ay = half_slice + (amp_y - half_slice) * growth if amp_y > half_slice else amp_y * np.ones_like(tau)
+        ay = start + (amp_y - start) * growth if amp_y > start else amp_y * np.ones_like(tau)
         ax = amp_x * growth
         phase = 2.0 * np.pi * tau / period
         return np.stack([ax * np.sin(0.5 * phase), self._search_side * ay * np.sin(phase)], axis=1)

@@ -123,3 +123,13 @@ def test_points_that_are_not_the_tip_are_not_believed():
     # refused: by the line's residual or, once the trimming dropped the wild points, by its heading
     assert fitted.method == "registration" and fitted.lag_time == 0.3 and fitted.direction == pytest.approx(true_d)
     assert "registration and the lag prior are used" in fitted.notes[0]
+
+
+def test_no_stick_slip_is_read_where_the_image_cannot_see_the_motion_along_the_axis():
+    """A needle across the imaging plane (out-of-plane insertion): its in-plane motion is a small part of
+    its travel, so an along-axis residual would be the tracker's scatter magnified, not a slip."""
+    across = np.array([0.2, 0.97, 0.1]) / np.linalg.norm([0.2, 0.97, 0.1])
+    entry = np.array([-0.01, -0.03, 0.02])
+    record = _insertion(across, entry, tau=0.4, noise=5e-5, stroke=5e-3)
+    fitted = fit_insertion(record, Registration(tuple(entry), tuple(across)), lag_prior=0.3)
+    assert fitted.method == "insertion" and fitted.stick_slip is None

@@ -183,3 +183,24 @@ def test_approach_waits_for_the_tip_to_be_seen():
 
 def test_motion_modes_are_the_documented_ones():
     assert MOTION_MODES == {Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH}
+
+
+def _sweep_amplitude(sup, start, end):
+    """The largest elevation offset of the search's plan between `start` and `end` s into it."""
+    return float(np.abs(sup.search_offsets(np.arange(start, end, 0.01))[:, 1]).max())
+
+
+@pytest.mark.parametrize("sigma, within", [(5e-5, 3 * 5e-5), (2e-3, CFG.probe.slice_thickness / 2)])
+def test_search_starts_as_wide_as_the_tips_elevation_was_uncertain(sigma, within):
+    """A tip tracked close to the plane until it vanished (an occluder) is searched for close to the plane
+    first; one whose elevation was uncertain, a half-slice out at once; both widen with time."""
+    sup = in_mode(Mode.TRACKING_LOST)
+    tracked = StateEstimate(1.0, kinematic_tip(0.02), np.zeros(3), np.diag([1e-8, sigma ** 2, 1e-8]),
+                            TrackingStatus.TRACKING, confirmed_depth=1.0)
+    sup.step(1.0, stages(needle=0.02), tracked)
+    lost = estimate(1.1, kinematic_tip(0.02), sigma=3e-3, status=TrackingStatus.LOST)
+    sup.step(1.1, stages(needle=0.02), lost)
+    assert sup.mode is Mode.SEARCH
+    growth = (CFG.supervisor.search_amplitude[1] - within) * 0.5 / (2 * CFG.supervisor.search_period)
+    assert within * 0.9 < _sweep_amplitude(sup, 0.0, 0.5) <= within + growth + 1e-9
+    assert _sweep_amplitude(sup, 3.0, 4.0) > CFG.probe.slice_thickness / 2
