@@ -226,14 +226,15 @@ def test_ssmx_corr_cuda_kernel_and_reference_agree_on_the_global_layout():
         torch.testing.assert_close(corr_cuda(x, z, m), corr_ref(x, z, m), rtol=1e-4, atol=1e-5)
 
 
-SHIPPED = Path(__file__).resolve().parents[2] / "perception" / "checkpoints"
-FIXTURE = Path(__file__).parent / "fixtures" / "per_submap_outputs.pt"
+FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURE = FIXTURES / "per_submap_outputs.pt"
 
 
-def test_shipped_checkpoints_load_as_per_submap_and_give_the_old_outputs():
-    """The fixture holds the head maps of the shipped lite / lite_v4 checkpoints computed by the code
-    before the global layout existed (torch 1 thread, seed 13 inputs). Their stored configs have no
-    xcorr_scan: they load as per_submap and must reproduce those maps. The tolerance is float32
+def test_pre_global_checkpoints_load_as_per_submap_and_give_the_old_outputs():
+    """The fixture holds the head maps of the lite / lite_v4 checkpoints shipped before the global layout
+    existed (kept as fixtures/pre_global_*.pt; the shipped lite.pt is now a global model), computed by the
+    code of that time (torch 1 thread, seed 13 inputs). Their stored configs have no xcorr_scan: they
+    load as per_submap and must reproduce those maps. The tolerance is float32
     rounding only: the numba kernel is compiled with fast-math, so another CPU may differ in the last
     bits, while any change of layout moves the maps by orders of magnitude more."""
     from needle.perception.checkpoint import load_model
@@ -244,7 +245,7 @@ def test_shipped_checkpoints_load_as_per_submap_and_give_the_old_outputs():
     try:
         for name in ("lite", "lite_v4"):
             for backend in ("cpu", "reference"):
-                model, _ = load_model(SHIPPED / f"{name}.pt", {"scan_backend": backend})
+                model, _ = load_model(FIXTURES / f"pre_global_{name}.pt", {"scan_backend": backend})
                 assert model.config.xcorr_scan == "per_submap"
                 c = model.config
                 gen = torch.Generator().manual_seed(13)
