@@ -103,14 +103,14 @@ def control_config_for(scenario, bench: BenchKnowledge) -> ControlConfig:
 
 def stick_slip_budget(config: ControlConfig, calibration: NeedleCalibration) -> float | None:
     """The blind-advance budget and slip allowance a measured stick-slip asks for, m (None: nothing
-    measured, or no more than the configured values allow already). Friction holds the tip while the
+    measured, or no more than both configured values allow already). Friction holds the tip while the
     stage goes on until the tissue gives: with a budget below the slip the needle stops on a tip that is
     only stuck, waits, and the tissue never gives (TIP_UNCONFIRMED). The cap keeps a real false lock
     (a tracker stuck on the shaft) from spending more than blind_advance_max."""
     if not calibration.stick_slip:
         return None
     wanted = min(STICK_SLIP_MARGIN * calibration.stick_slip, config.supervisor.blind_advance_max)
-    if wanted <= max(config.supervisor.blind_advance, config.plausibility.slip_allowance):
+    if wanted <= min(config.supervisor.blind_advance, config.plausibility.slip_allowance):
         return None
     return wanted
 

@@ -128,3 +128,14 @@ def test_the_stick_slip_is_measured_and_sets_the_blind_advance_budget():
     assert config.plausibility.slip_allowance == config.supervisor.blind_advance
     huge = NeedleCalibration(CALIBRATION.entry_point, CALIBRATION.direction, 0.4, "insertion", stick_slip=0.01)
     assert control_config_for(scenario, _bench(huge)).supervisor.blind_advance == defaults.supervisor.blind_advance_max
+
+
+def test_a_slip_between_the_two_budgets_raises_only_the_smaller():
+    """0.5 mm measured asks for 0.75 mm: above the 0.5 mm slip allowance, below the 1 mm blind advance."""
+    scenario = load_scenario(None)
+    defaults = scenario.control
+    assert defaults.plausibility.slip_allowance < 0.75e-3 < defaults.supervisor.blind_advance
+    mid = NeedleCalibration(CALIBRATION.entry_point, CALIBRATION.direction, 0.4, "insertion", stick_slip=0.5e-3)
+    config = control_config_for(scenario, _bench(mid))
+    assert config.plausibility.slip_allowance == pytest.approx(0.75e-3)
+    assert config.supervisor.blind_advance == defaults.supervisor.blind_advance
