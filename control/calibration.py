@@ -158,10 +158,10 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
     best = None
     for tau in LAG_GRID:
         cut = np.interp(record.tip_t, record.encoder_t, lag_filtered(record.encoder_t, record.encoder_depth, tau))
-        a, b, rms, _ = _fit_in_plane(cut, points)
+        a, b, rms, keep = _fit_in_plane(cut, points)
         if best is None or rms < best[0] - 1e-12:
-            best = (rms, float(tau), a, b, cut)
-    rms, tau, _, slope, cut = best
+            best = (rms, float(tau), a, b, keep, cut)
+    rms, tau, intercept, slope, keep, cut = best
     notes = []
     scatter = _rest_scatter(record)
     line_limit = max(LINE_RESIDUAL_LIMIT, 4.0 * scatter)
@@ -178,7 +178,7 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
                      f"motion is no first-order lag, the lag is not identified (prior {lag_prior:g} s)")
         tau = float(lag_prior)
         cut = np.interp(record.tip_t, record.encoder_t, lag_filtered(record.encoder_t, record.encoder_depth, tau))
-        _, slope, _, _ = _fit_in_plane(cut, points)
+        intercept, slope, _, keep = _fit_in_plane(cut, points)
     reg_direction = np.asarray(reg.direction)
     reg_entry = np.asarray(reg.entry_point)
     heading = slope / max(float(np.linalg.norm(slope)), 1e-12)
@@ -201,22 +201,23 @@ def fit_insertion(record: CalibrationInsertion, registration: Registration, lag_
                          f"calibration insertion: its heading is {turn:.1f} deg from the registration's (> {limit:.1f} "
                          f"deg: {HEADING_SIGMAS:g} times its stated error plus {BEND_ALLOWANCE_DEG:g} deg of bending): the "
                          "registration and the lag prior are used")
-    slip = stick_slip_deficit(record, cut, points)
+    slip = stick_slip_deficit(cut, points, intercept, slope, keep)
     return NeedleCalibration(tuple(float(v) for v in entry), tuple(float(v) for v in direction), tau, "insertion",
                              samples=int(len(record.tip_t)), residual_rms=rms, notes=tuple(notes), stick_slip=slip)
 
 
-def stick_slip_deficit(record: CalibrationInsertion, cut: np.ndarray, points: np.ndarray) -> float | None:
+def stick_slip_deficit(cut: np.ndarray, points: np.ndarray, a: np.ndarray, b: np.ndarray,
+                       keep: np.ndarray) -> float | None:
     """The height of the tracked tip's sawtooth along the axis, m (0: a smooth insertion; None: the image
     cannot see the motion along the axis, a needle across the imaging plane).
 
-    `cut`: the lag-filtered stage depth at the tracked frames, `points`: their in-plane tip positions.
+    `cut`: the lag-filtered stage depth at the tracked frames, `points`: their in-plane tip positions,
+    `a`, `b`, `keep`: the line _fit_in_plane fitted to them and the points it kept.
     The along-axis residual about the fitted line p = a + b cut, in units of cut length, spans the
     slips; its spread over the last quarter of the frames (the dwell, where the tip stands still)
     is the tracker's own. Only the points the line fit kept count (a frame locked elsewhere is no
     slip). A tracker whose scatter is as large as the slips reads less than them (its noise is
     subtracted): the budgets then stay the configured ones, the safe side."""
-    a, b, _, keep = _fit_in_plane(cut, points)
     if float(b @ b) < MIN_IN_IMAGE:
         return None      # the residual along the axis would be the tracker's scatter magnified
     length = float(np.linalg.norm(b))
