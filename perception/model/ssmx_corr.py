@@ -90,6 +90,18 @@ class SSMXCorr(nn.Module):
         offsets = (torch.arange(n) * self.pixels).view(n, 1, 1)
         return torch.where(is_x, index + offsets, index)
 
+    def _gather(self, per_token: torch.Tensor, sequences: int) -> torch.Tensor:
+        """(B, K or 1, ch, L_pool) -> (B, S, K, ch, L): each sequence's tokens, in scan order.
+
+        One gather along the token axis over broadcast views writes the scan's layout directly; advanced
+        indexing (tensor[..., index]) put the index dimensions first and needed a permuted copy after it,
+        several times slower per frame for the same values."""
+        batch, _, channels, pool_size = per_token.shape
+        shape = (batch, sequences, self.K, channels)
+        index = self.pool_index.view(1, sequences, self.K, 1, -1)
+        return torch.gather(per_token.unsqueeze(1).expand(*shape, pool_size), 4,
+                            index.expand(*shape, index.shape[-1]))
+
     def forward(self, x: torch.Tensor, z: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
         """x (B, D, H_x, W_x), z (B, D, P), m (B, D, T') or None -> x-hat (B, D, H_x, W_x)."""
         batch = x.shape[0]
@@ -105,14 +117,10 @@ class SSMXCorr(nn.Module):
         dt_low, Bp, Cp = proj.split([self.R, self.N, self.N], dim=2)
         # softplus on the pool, before the gather: the same values, computed once per token
         dt = F.softplus(torch.einsum("bkrl,kdr->bkdl", dt_low, self.dt_proj) + self.dt_bias.unsqueeze(-1))
-        index = self.pool_index                                               # (S, K, L)
-        S, K, L = index.shape
-        kk = torch.arange(K, device=x.device).view(1, K, 1)
-        # Advanced indexing puts the (S, K, L) index dims first: (S, K, L, B, ch).
-        u = pool[:, :, index].permute(0, 2, 3, 1, 4)                          # (B, S, K, D, L)
-        delta = dt[:, kk, :, index].permute(3, 0, 1, 4, 2)                    # (B, S, K, D, L)
-        Bs = Bp[:, kk, :, index].permute(3, 0, 1, 4, 2)                       # (B, S, K, N, L)
-        Cs = Cp[:, kk, :, index].permute(3, 0, 1, 4, 2)
+        S, K, L = self.pool_index.shape
+        u = self._gather(pool.unsqueeze(1), S)                                # (B, S, K, D, L)
+        delta = self._gather(dt, S)                                           # (B, S, K, D, L)
+        Bs, Cs = self._gather(Bp, S), self._gather(Cp, S)                     # (B, S, K, N, L)
         rows = batch * S
         y = self.scan(u.reshape(rows, K * self.D, L), delta.reshape(rows, K * self.D, L),
                       -torch.exp(self.A_log), Bs.reshape(rows, K, self.N, L), Cs.reshape(rows, K, self.N, L),
@@ -136,6 +144,18 @@ class ConvXCorr(nn.Module):
         super().__init__()
         self.hz = config.template_feat
         self.motion = nn.Linear(config.inner, config.inner) if config.motion_tokens else None
+
+    def _gather(self, per_token: torch.Tensor, sequences: int) -> torch.Tensor:
+        """(B, K or 1, ch, L_pool) -> (B, S, K, ch, L): each sequence's tokens, in scan order.
+
+        One gather along the token axis over broadcast views writes the scan's layout directly; advanced
+        indexing (tensor[..., index]) put the index dimensions first and needed a permuted copy after it,
+        several times slower per frame for the same values."""
+        batch, _, channels, pool_size = per_token.shape
+        shape = (batch, sequences, self.K, channels)
+        index = self.pool_index.view(1, sequences, self.K, 1, -1)
+        return torch.gather(per_token.unsqueeze(1).expand(*shape, pool_size), 4,
+                            index.expand(*shape, index.shape[-1]))
 
     def forward(self, x: torch.Tensor, z: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
         batch, channels, height, width = x.shape
