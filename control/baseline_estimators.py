@@ -7,6 +7,12 @@
 - TrackerOnlyEstimator: raw tracker observations, no fusion. The tip is the last observation with
   enough confidence, placed in W with the probe pose at its acquisition time; no gate, no motion
   model, no encoder prediction. It reports LOST after `lost_after_misses` low-confidence frames.
+  What it does not fake is the depth an observation accounts for (`confirmed_depth`, which the
+  supervisor and the safety monitor hold the needle to): a confident detection that stays put while
+  the needle advances (a false lock on the shaft or on tissue) accounts only for the depth at which
+  it last moved with the needle, by the same progress rule as the fused estimator's
+  (plausibility.ProgressReference), so the needle stops within the blind-advance budget instead of
+  driving on towards its depth limit.
 Both offer what ControlLoop uses of TipEstimator: add_encoder, add_observation, estimate, status.
 """
 from __future__ import annotations
@@ -19,7 +25,8 @@ import numpy as np
 from needle.control.config import ControlConfig
 from needle.control.encoder_history import EncoderHistory
 from needle.control.estimator import ObservationResult, Outcome
-from needle.control.kinematics import ImagingModel, NeedleModel
+from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
+from needle.control.plausibility import ProgressReference, TipRegion
 from needle.types import AXES, StateEstimate, TrackingStatus
 from needle.errors import DataError
 from needle.events import Event
@@ -79,6 +86,9 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._t_seen = -math.inf
         self._misses = 0
         self._depth_seen: float | None = None
+        self._region = TipRegion(self.config)
+        self._reference = ProgressReference()
+        self._lag = AxialLag(self.config.needle.axial_lag_time)
 
     def add_observation(self, obs, now: float | None = None) -> ObservationResult:
         self._ready()
@@ -91,7 +101,13 @@ class TrackerOnlyEstimator(_EncoderBased):
         if self._tip is not None and obs.t_acquired > self._t_seen:
             self._velocity = (tip - self._tip) / (obs.t_acquired - self._t_seen)
         self._tip, self._t_seen, self._misses = tip, obs.t_acquired, 0
-        self._depth_seen = self.encoders.at("needle", obs.t_acquired)[0]
+        depth, rate = self.encoders.at("needle", obs.t_acquired)
+        lag = self._lag.update(obs.t_acquired, rate)
+        offset = self._region.along_path_offset(tip, depth, lag)
+        drift = self._region.offset_drift(depth)
+        behind = self._reference.behind(offset, depth, drift)
+        self._reference = self._reference.follow(offset, depth, drift)
+        self._depth_seen = depth - behind
         return ObservationResult(Outcome.ACCEPTED)
 
     def estimate(self, t: float) -> StateEstimate:

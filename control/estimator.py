@@ -69,7 +69,7 @@ from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_loc
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
-from needle.control.plausibility import Rejection, TipRegion, out_of_plane
+from needle.control.plausibility import ProgressReference, Rejection, TipRegion, out_of_plane
 
 SOURCE = "control.estimator"
 _P, _V, _B = slice(0, 3), slice(3, 6), slice(6, 9)
@@ -107,8 +107,7 @@ class _FilterState:
     candidate: Optional[tuple] = None    # (depth, lag, point in W) of the last candidate
     candidate_offset: Optional[float] = None  # mean along-path offset of the candidates in the streak, m
     offset: Optional[float] = None       # smoothed along-path offset of the confirmed track, m
-    offset_ref: Optional[float] = None   # the track's reference offset (follows slowly, in travel), m
-    ref_depth: float = 0.0               # needle depth at which offset_ref was last updated, m
+    reference: ProgressReference = ProgressReference()   # the track's reference offset (follows in travel)
     confirmed_depth: Optional[float] = None  # needle depth the last confirmed observation accounts for, m
     echoes: tuple = ()                   # EchoSamples of the confirmed track within the elevation window
     pending_echoes: tuple = ()           # EchoSamples of the current candidate streak
@@ -121,7 +120,6 @@ class _FilterState:
 
 NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
 OFFSET_SMOOTHING = 0.2      # weight of a new observation in the smoothed along-path offset
-REFERENCE_TRAVEL = 3e-3     # m of needle travel over which the track's reference offset follows the smoothed one
 
 
 @dataclass(frozen=True)
@@ -376,7 +374,8 @@ class TipEstimator:
         offset = self.region.along_path_offset(z_rest, depth, lag)
         sighting = (depth, lag, z_rest)
         if not state.confirmed:
-            behind = self._behind_reference(state, offset, depth, slack=self.pcfg.consistency_tolerance)
+            behind = state.reference.behind(offset, depth, self.region.offset_drift(depth),
+                                            slack=self.pcfg.consistency_tolerance)
             if behind > self.blind_advance:
                 return self._reject(state, obs, self._no_progress(behind))
             consistent = state.candidate is not None and self._consistent(state.candidate, sighting, obs.confidence)
@@ -392,10 +391,10 @@ class TipEstimator:
         else:
             smoothed = offset if offset is None or state.offset is None else \
                 state.offset + OFFSET_SMOOTHING * (offset - state.offset)
-        behind = self._behind_reference(state, smoothed, depth)
+        behind = state.reference.behind(smoothed, depth, self.region.offset_drift(depth))
         if behind > self.blind_advance:
             return self._reject(state, obs, self._no_progress(behind))
-        reference = self._follow_reference(state, smoothed, depth)
+        reference = state.reference.follow(smoothed, depth, self.region.offset_drift(depth))
         if state.confirmed:
             echoes = state.echoes + self._echo_sample(obs, z_rest, depth)
         else:
@@ -420,8 +419,7 @@ class TipEstimator:
         del elevation["fix"]
         return (replace(state, x=x, P=P, rejections=0, misses=0, last_accept=obs.t_acquired, lost_widened=False,
                         confirmed=True, streak=0, candidate=sighting, candidate_offset=None, offset=smoothed,
-                        offset_ref=reference,
-                        ref_depth=depth, confirmed_depth=depth - max(0.0, behind), echoes=echoes,
+                        reference=reference, confirmed_depth=depth - max(0.0, behind), echoes=echoes,
                         pending_echoes=(), elevation_fixed=fixed, **elevation),
                 d2, Outcome.ACCEPTED)
 
@@ -463,28 +461,6 @@ class TipEstimator:
         return Rejection("NO_PROGRESS", f"does not move with the needle: {behind * 1e3:.2f} mm behind where the "
                          f"confirmed track and the encoder put the tip (blind-advance budget "
                          f"{self.blind_advance * 1e3:.2f} mm)", behind - self.blind_advance)
-
-    def _behind_reference(self, state: _FilterState, offset: Optional[float], depth: float,
-                          slack: float = 0.0) -> float:
-        """How far (m) the along-path offset has fallen behind the confirmed track's reference (which
-        may itself fall by the region's offset drift per metre of travel); 0 where the image cannot see
-        along-path motion or there is no track yet."""
-        if offset is None or state.offset_ref is None:
-            return 0.0
-        reference = state.offset_ref - self.region.offset_drift(depth) * abs(depth - state.ref_depth)
-        return max(0.0, reference - offset - slack)
-
-    def _follow_reference(self, state: _FilterState, offset: Optional[float], depth: float) -> Optional[float]:
-        """The track's reference offset follows the smoothed one over REFERENCE_TRAVEL of needle travel
-        (not in time: a held needle keeps it), falling by at most the region's offset drift per metre:
-        a detection stuck on a fixed point then falls behind it by nearly all of the travel."""
-        if offset is None:
-            return state.offset_ref
-        if state.offset_ref is None:
-            return offset
-        travel = abs(depth - state.ref_depth)
-        step = (offset - state.offset_ref) * min(1.0, travel / REFERENCE_TRAVEL)
-        return state.offset_ref + max(step, -self.region.offset_drift(depth) * travel)
 
     def _consistent(self, previous: tuple, current: tuple, confidence: float) -> bool:
         """Two sightings agree with each other and with the needle's motion between them (within twice

@@ -116,6 +116,36 @@ class TipRegion:
         return float(residual @ d_image) / weight
 
 
+REFERENCE_TRAVEL = 3e-3     # m of needle travel over which a track's reference offset follows its offset
+
+
+@dataclass(frozen=True)
+class ProgressReference:
+    """The along-path offset a tip that moves with the needle keeps (`along_path_offset`), as a track's
+    reference: it follows the track's offset over REFERENCE_TRAVEL of needle travel (not in time: a held
+    needle keeps it) and falls by at most `drift` (TipRegion.offset_drift) per metre of travel, so a
+    detection stuck on a fixed point falls behind it by nearly all of the travel. `offset` None: the
+    image cannot see along-path motion, nothing is known or changed."""
+
+    offset: Optional[float] = None
+    depth: float = 0.0          # needle depth at which it was last updated, m
+
+    def behind(self, offset: Optional[float], depth: float, drift: float, slack: float = 0.0) -> float:
+        """How far (m) `offset` at needle depth `depth` has fallen behind the reference; 0 where unknown."""
+        if offset is None or self.offset is None:
+            return 0.0
+        return max(0.0, self.offset - drift * abs(depth - self.depth) - offset - slack)
+
+    def follow(self, offset: Optional[float], depth: float, drift: float) -> "ProgressReference":
+        if offset is None:
+            return self
+        if self.offset is None:
+            return ProgressReference(offset, depth)
+        travel = abs(depth - self.depth)
+        step = (offset - self.offset) * min(1.0, travel / REFERENCE_TRAVEL)
+        return ProgressReference(self.offset + max(step, -drift * travel), depth)
+
+
 def out_of_plane(tip_elevation: float, elevation_sigma: float, plane: float, half_slice: float) -> Optional[Rejection]:
     """The predicted tip lies outside the beam's slice (by more than twice its elevation sigma): an echo
     in this plane is the shaft crossing it, not the tip."""

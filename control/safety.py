@@ -8,7 +8,11 @@ It knows the limits and the mode, not the controller. A command is approved only
 - moves an axis only in a mode that allows it (APPROACH, INSERT, RETRACT; SEARCH for the probe), and
   advances the needle only while the tip estimate is tight, tracking not lost for long, and the
   needle not further than the blind-advance budget (plus one plan step at the top insertion speed)
-  past the depth the last confirmed tip observation accounts for.
+  past the depth the last confirmed tip observation accounts for, nor than that budget behind the
+  shortest cut the tip can have at the needle's depth (plausibility.TipRegion from the calibration and
+  the encoder, with the largest compression lag): the second does not rest on what the estimator
+  says it has confirmed, so a tip estimate that stays put while the needle advances (a false lock)
+  stops the needle even from an estimator that claims every depth.
 Where motion is not allowed, an axis must be braking: its speed must stay inside a braking envelope
 that starts when the stop was required (the speed then plus what a jerk-limited ramp-down of the
 acceleration adds, for a grace period of one MPC step plus that ramp, then falling at least at half
@@ -29,6 +33,7 @@ from needle.events import Event, Fault
 
 from needle.control.config import AxisLimit, ControlConfig
 from needle.control.kinematics import brake, braking_distance
+from needle.control.plausibility import TipRegion
 from needle.control.supervisor import MOVING_AXES, Mode, tip_sigma_max
 from needle.types import AXES, StageCommand, StateEstimate, TrackingStatus
 
@@ -82,6 +87,8 @@ class SafetyMonitor:
         # step at the top insertion speed on top
         sup = config.supervisor
         self._blind_allowance = sup.blind_advance + sup.insertion_speed_range[1] * config.mpc.dt
+        self._region = TipRegion(config)
+        self._largest_lag = config.needle.axial_lag_time * sup.insertion_speed_range[1]
 
     # -------------------------------------------------------------- set-up
     def reset(self, t: float, positions: Mapping[str, float], velocities: Mapping[str, float] | None = None) -> None:
@@ -270,6 +277,14 @@ class SafetyMonitor:
         if depth is not None and depth > estimate.confirmed_depth + self._blind_allowance:
             return True, (f"{(depth - estimate.confirmed_depth) * 1e3:.2f} mm past the last confirmed tip "
                           f"(budget {sup.blind_advance * 1e3:.2f} mm)")
+        if depth is not None:
+            band = self._region.band(depth, self._largest_lag)
+            needle = self._region.needle
+            cut = float((np.asarray(estimate.tip_position) - needle.entry_point) @ needle.direction)
+            if band.shortest - cut > self._blind_allowance:
+                return True, (f"the tip estimate is {(band.shortest - cut) * 1e3:.2f} mm behind the shortest cut the "
+                              f"tip can have at depth {depth * 1e3:.2f} mm (budget {sup.blind_advance * 1e3:.2f} mm): "
+                              f"it does not move with the needle")
         return False, ""
 
     def _brake(self, t: float, prev: StageCommand, dt: float) -> StageCommand:

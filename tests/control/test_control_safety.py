@@ -233,3 +233,47 @@ def test_adversarial_commands_never_reach_the_drives(steps):
         verdict = m.check_commands(t, mode, proposed, estimate, DT)
         history.append((mode, prev, dict(zip(AXES, verdict.commands)), blocked or m.tripped))
     assert_safe(history)
+
+
+def test_a_tip_estimate_that_stays_put_while_the_needle_advances_stops_it_whatever_the_estimator_confirms():
+    """The estimator claims every depth (confirmed_depth = the needle's), its tip stays where it was at
+    20 mm: the monitor's own check (the shortest cut the tip can have at the needle's depth, from the
+    calibration and the encoder) blocks the needle once that has run more than the budget past it."""
+    needle = CFG.needle
+    entry, direction = np.asarray(needle.entry_point), np.asarray(needle.direction)
+    stuck = entry + 0.02 * direction
+    events = []
+    speed = CFG.supervisor.insertion_speed_range[1]
+    moving = {a: (speed if a == "needle" else 0.0) for a in AXES}
+    m = SafetyMonitor(CFG, on_event=events.append)
+    m.reset(0.0, START, moving)
+    depth, blocked_at = START["needle"], None
+    for k in range(1, 3000):
+        depth += speed * DT
+        estimate = StateEstimate(k * DT, stuck, np.zeros(3), np.eye(3) * (2e-4) ** 2, TrackingStatus.TRACKING,
+                                 confirmed_depth=depth)
+        verdict = m.check_commands(k * DT, Mode.INSERT, commands(k * DT, needle=(depth, speed, 0.0)), estimate, DT)
+        if verdict.faults:
+            blocked_at = depth
+            break
+    assert blocked_at is not None, "the needle was never stopped"
+    fault = events[0]
+    assert fault.code == "MOTION_NOT_ALLOWED" and "does not move with the needle" in fault.message, fault.message
+    # where: once the shortest cut the tip can have (depth less calibration, axial loss and slip
+    # allowances; no lag configured) is the budget plus one plan step past the stuck tip, and the
+    # needle has not braked within the grace every stop gets (one MPC step plus the jerk ramp)
+    p = CFG.plausibility
+    shortest = blocked_at * (1 - p.axial_shortfall) - p.slip_allowance - p.calibration_tolerance
+    allowance = CFG.supervisor.blind_advance + speed * CFG.mpc.dt
+    grace = CFG.mpc.dt + LIM["needle"].max_acceleration / LIM["needle"].max_jerk
+    assert allowance < shortest - 0.02 <= allowance + speed * (grace + 2 * DT)
+    # a tip that moves with the needle is never stopped by it
+    m = SafetyMonitor(CFG)
+    m.reset(0.0, START, moving)
+    depth = START["needle"]
+    for k in range(1, 3000):
+        depth += speed * DT
+        estimate = StateEstimate(k * DT, entry + (depth - 1e-3) * direction, np.zeros(3), np.eye(3) * (2e-4) ** 2,
+                                 TrackingStatus.TRACKING, confirmed_depth=depth)
+        verdict = m.check_commands(k * DT, Mode.INSERT, commands(k * DT, needle=(depth, speed, 0.0)), estimate, DT)
+        assert not verdict.faults, verdict.faults[0].message

@@ -7,6 +7,7 @@ the run ends in the row's designed safe state (QUICK_STOP: every axis at rest; t
 the needle held while the probe may search); what was logged before the fault is intact; and
 `needle replay` reproduces the run's decisions from its log."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -66,3 +67,27 @@ def test_fault_matrix_row(row, tmp_path):
         result = replay(outcome.out)
         assert result.reproduced, result.summary()
         assert result.truncated == row.log_fails
+
+
+TRUST_ROWS = [r for r in ROWS if r.trust]
+
+
+# A box stuck in the image (tracker_fixed_point) moves in W with the probe while it searches, so the
+# baseline, which has no motion model to tell, re-acquires it after the search and may spend the budget
+# once more (1.53 mm measured in this 6.5 s row, against the fused loop's 1.27 mm).
+BASELINE_SLACK = {"tracker_fixed_point": BUDGET}
+
+
+@pytest.mark.parametrize("row", TRUST_ROWS, ids=[r.kind for r in TRUST_ROWS])
+def test_a_confidently_wrong_tracker_cannot_drive_the_needle_through_the_tracker_only_baseline(row, tmp_path):
+    """The tracker-only comparison baseline fuses nothing and gates nothing, but the depth it says an
+    observation accounts for is honest (a detection that stops moving with the needle accounts only for
+    where it last did), and the safety monitor checks the estimate against where the tip can be at the
+    needle's depth on its own. Before, a false lock drove the needle on to its depth limit (45 mm past
+    the target in the accuracy suite's bending row); the wrong jump ahead only stops it short."""
+    row = replace(row, extra='[compare]\nestimator = "tracker_only"\n')
+    outcome = run_row(row, tmp_path / "run")
+    assert outcome.metrics["limit_violations"] == 0, outcome.metrics["axes"]
+    assert outcome.blind is not None and outcome.blind.first_wrong is not None, "the injection never acted"
+    slack = row.trust_slack + BASELINE_SLACK.get(row.kind, 0.0)
+    assert outcome.blind.advance <= BUDGET + slack, (outcome.blind, outcome.metrics["event_counts"])
