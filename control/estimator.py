@@ -1,12 +1,13 @@
 """Kalman fusion of tracker tip observations with the needle- and probe-stage encoders.
 
 State (9): tip position p (W, 3), tip velocity v (3), kinematic offset b (3) = true tip minus
-encoder-kinematic tip (needle bending, axial lag, entry-point error). Model: p' = p + v dt with
+encoder-kinematic tip (needle bending, entry-point error, lag beyond the calibrated lag model). Model: p' = p + v dt with
 white-noise acceleration, b a random walk.
 
 Measurements
-- needle encoder at every filter step: p - b = entry + s(t) d  and  v = s_dot(t) d (the velocity
-  noise covers the bending rate). Between images the estimate therefore follows the stage and keeps
+- needle encoder at every filter step: p - b = entry + (s(t) - L(t)) d  and  v = (L(t) / tau) d, with
+  L the compression lag of the calibrated time constant tau (L' = s_dot - L / tau; L = 0 and v = s_dot d
+  without a lag); the velocity noise covers the bending rate. Between images the estimate therefore follows the stage and keeps
   the last learned offset; its uncertainty grows only with the offset's random walk.
 - tip observation (pixel box centre): mapped pixel -> P -> W with the probe pose from the probe
   encoders *at the frame's acquisition time*; it measures the tip's lateral x and depth z in W.
@@ -270,7 +271,7 @@ class TipEstimator:
         if self._base is None:
             t = t - self.cfg.max_observation_age  # so an observation still in flight can be applied
             s, s_dot = self.encoders.at("needle", t)
-            x = np.concatenate([self.needle.kinematic_tip(s), self.needle.kinematic_velocity(s_dot), np.zeros(3)])
+            x = np.concatenate([*self._lagged_kinematics(t, s, s_dot), np.zeros(3)])
             sb = np.asarray(self.cfg.initial_offset_sigma)
             P = np.zeros((9, 9))
             P[_B, _B] = np.diag(sb ** 2)
@@ -330,9 +331,21 @@ class TipEstimator:
             x[7] += shift
             state = replace(state, x=x)
         state = self._predict(state, t)
-        z = np.concatenate([self.needle.kinematic_tip(s), self.needle.kinematic_velocity(s_dot)])
+        z = np.concatenate(self._lagged_kinematics(t, s, s_dot))
         x, P = kf_update(state.x, state.P, z, self._R_enc, self._H_enc)
         return replace(state, x=x, P=P)
+
+    def _lagged_kinematics(self, t: float, s: float, s_dot: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where the encoder puts the tip and how fast it cuts, with the calibrated compression lag L:
+        the tip has cut s - L, at the rate L / tau the lag recovers (L' = s_dot - L / tau). With the
+        lag in the measurement the offset b holds only what the lag model does not explain, and a
+        needle that stops with the tip out of sight still moves the estimate on by the lag the tissue
+        gives back (before, b kept the lag of the moving needle and the estimate stayed behind by it)."""
+        tau = self.config.needle.axial_lag_time
+        if tau <= 0.0:
+            return self.needle.kinematic_tip(s), self.needle.kinematic_velocity(s_dot)
+        lag = self.lag_at(t)
+        return self.needle.kinematic_tip(s - lag), self.needle.kinematic_velocity(lag / tau)
 
     def _apply(self, state: _FilterState, obs: TipObservation) -> tuple[_FilterState, float, Outcome]:
         state = self._step(state, obs.t_acquired)

@@ -17,9 +17,9 @@ FRAME_EVERY = 8  # 32 ms frames
 
 
 def simulate(Plant, seconds=2.0, seed=0, tracker=SimulatedTrackerConfig(), speed=0.004, follow_probe=True,
-             invisible=None, hook=None, config=None, elevation_bias=0.0):
-    """Insert at `speed`, image every frame, deliver observations at their arrival time.
-    Returns (estimator, records) with one record (t, truth, estimate) per frame."""
+             invisible=None, hook=None, config=None, elevation_bias=0.0, stop_at=None):
+    """Insert at `speed` (until `stop_at`, s, then hold), image every frame, deliver observations at
+    their arrival time. Returns (estimator, records) with one record (t, truth, estimate) per frame."""
     config = config or ControlConfig()
     plant = Plant(config)
     events: list[Event] = []
@@ -29,7 +29,10 @@ def simulate(Plant, seconds=2.0, seed=0, tracker=SimulatedTrackerConfig(), speed
     records = []
     for k in range(int(seconds / DT)):
         t = plant.t
-        plant.axes["needle"].command(speed * t, speed)
+        if stop_at is None or t < stop_at:
+            plant.axes["needle"].command(speed * t, speed)
+        else:
+            plant.axes["needle"].command(speed * stop_at, 0.0)
         if follow_probe:
             tip = plant.true_tip()
             plant.axes["probe_x"].command(tip[0])
@@ -176,3 +179,33 @@ def test_no_estimate_before_encoders():
     est = TipEstimator(ControlConfig())
     with pytest.raises(DataError, match="encoder"):
         est.estimate(0.0)
+
+
+def test_a_needle_that_stops_with_the_tip_out_of_sight_moves_the_estimate_on_by_the_lag_it_gives_back(plant_cls):
+    """The tip follows the stage through a first-order compression lag (tau 0.4 s, 0.8 mm at 2 mm/s).
+    The needle stops as the tip goes out of sight; over the next 2 s the tissue gives the lag back and
+    the tip moves on 0.8 mm. The estimate, with the calibrated lag in its encoder model, moves with it."""
+    tau, speed = 0.4, 0.002
+
+    class LaggingPlant(plant_cls):
+        bending, entry_error, elevation_drift, axial_lag = 0.0, (0.0, 0.0, 0.0), 0.0, 0.0
+        lag = 0.0
+
+        def step(self, dt):
+            super().step(dt)
+            decay = np.exp(-dt / tau)
+            self.lag = self.lag * decay + tau * self.axes["needle"].velocity * (1.0 - decay)
+
+        def offset(self):
+            return super().offset() - self.lag * self.needle.direction
+
+    config = ControlConfig.model_validate({"needle": {"axial_lag_time": tau}})
+    est, records, _ = simulate(LaggingPlant, seconds=4.0, seed=2, speed=speed, config=config,
+                               invisible=(2.0, 4.0), stop_at=2.0)
+    before = [r for r in records if 1.0 < r[0] < 2.0]
+    t_end, truth_end, estimate_end, _ = records[-1]
+    truth_stop = [r for r in records if r[0] < 2.0][-1][1]
+    assert np.linalg.norm(truth_end - truth_stop) > 0.6e-3          # the tip moved on after the stop
+    along = est.needle.direction
+    assert max(abs(float((e.tip_position - truth) @ along)) for _, truth, e, _ in before) < 0.3e-3
+    assert abs(float((estimate_end.tip_position - truth_end) @ along)) < 0.2e-3
