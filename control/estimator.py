@@ -70,7 +70,8 @@ from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_loc
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
-from needle.control.plausibility import ProgressReference, Rejection, TipRegion, out_of_plane
+from needle.control.plausibility import (IMAGE_FIXED_WINDOW, ProgressReference, Rejection, Sighting, TipRegion,
+                                         fixed_in_image, out_of_plane)
 
 SOURCE = "control.estimator"
 _P, _V, _B = slice(0, 3), slice(3, 6), slice(6, 9)
@@ -117,6 +118,7 @@ class _FilterState:
     drift_fixes: tuple = ()              # DriftFixes over the last elevation.drift_travel of insertion
     drift: float = 0.0                   # elevation drift per metre of insertion, m/m
     elevation_fixed: bool = False        # the last fused observation had an elevation fix
+    sightings: tuple = ()                # Sightings of the last IMAGE_FIXED_WINDOW s (plausibility.fixed_in_image)
 
 
 NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
@@ -372,6 +374,10 @@ class TipEstimator:
                      or out_of_plane(float(state.x[1]), float(np.sqrt(max(state.P[1, 1], 0.0))), pose.y, half_slice))
         if rejection is not None:
             return self._reject(state, obs, rejection)
+        residual = (z_rest - self.needle.kinematic_tip(depth - lag))[[0, 2]]
+        sightings = tuple(s for s in state.sightings if obs.t_acquired - s.t <= IMAGE_FIXED_WINDOW)
+        state = replace(state, sightings=sightings + (Sighting(obs.t_acquired, residual, (z_rest - pose.position)[[0, 2]],
+                                                                          pose.position[[0, 2]]),))
         scale = (self.cfg.pixel_sigma / max(obs.confidence, 1e-3)) ** 2
         probe_var = self.cfg.encoder_position_sigma ** 2
         R = np.diag([scale * g.spacing_x ** 2 + probe_var, self._var_slice + probe_var,
@@ -399,6 +405,10 @@ class TipEstimator:
             if streak < self.pcfg.confirm_observations:
                 return replace(state, streak=streak, candidate=sighting, candidate_offset=mean, rejections=0,
                                misses=0, pending_echoes=pending), d2, Outcome.CANDIDATE
+            # a new track must not be a box stuck in the image that the searching probe drags along
+            image_fixed = fixed_in_image(state.sightings, self.cfg.pixel_sigma * max(g.spacing_x, g.spacing_z))
+            if image_fixed is not None:
+                return self._reject(state, obs, image_fixed)
             state = replace(state, pending_echoes=pending)
             smoothed = mean       # confirmed: the smoothed offset starts from the streak's mean
         else:

@@ -35,7 +35,7 @@ ELEVATION_SAMPLES = 21      # points across the slice at which an observation's 
 
 @dataclass(frozen=True)
 class Rejection:
-    """Why an observation is not the tip: `code` ON_SHAFT, OFF_PATH, OUT_OF_PLANE or NO_PROGRESS,
+    """Why an observation is not the tip: `code` ON_SHAFT, OFF_PATH, OUT_OF_PLANE, NO_PROGRESS or IMAGE_FIXED,
     a one-line `reason`, and the distance (m) by which it misses what the check allows."""
 
     code: str
@@ -144,6 +144,45 @@ class ProgressReference:
         travel = abs(depth - self.depth)
         step = (offset - self.offset) * min(1.0, travel / REFERENCE_TRAVEL)
         return ProgressReference(self.offset + max(step, -drift * travel), depth)
+
+
+IMAGE_FIXED_WINDOW = 1.0   # s of recent sightings the image-fixed test looks at
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """One plausible observation for the image-fixed test: its time, its x-z residual from where the
+    lag model puts the tip (W, m), its x-z position in the probe's frame (m) and the probe's x-z
+    position in W then (m)."""
+
+    t: float
+    residual: np.ndarray
+    in_probe: np.ndarray
+    probe: np.ndarray
+
+
+def fixed_in_image(sightings: tuple, noise: float) -> Optional[Rejection]:
+    """A detection that moves with the probe, not with the needle, is fixed in the image (an artefact,
+    a stuck box), not the tip. The tip's residual from the lag model's tip stays put whatever the probe
+    does; an image-fixed box keeps its position in the probe's frame. Judged only where the probe moved
+    by more than twice the standard error of the sightings' mean (tracker noise `noise`, m, one sigma,
+    over sqrt(n)): the box is image-fixed where "constant in the probe's frame" leaves at most a quarter
+    of the scatter that "constant residual" does (for a true tip the reverse holds, since the probe's
+    motion adds to its scatter in the probe's frame; a ratio of 4 keeps chance out at ~30 sightings)."""
+    if len(sightings) < 4:
+        return None
+    residual = np.array([s.residual for s in sightings])
+    probe = np.array([s.probe for s in sightings])
+    spread = float(np.sqrt(np.mean(np.sum((probe - probe.mean(axis=0)) ** 2, axis=1))))
+    if spread <= 2.0 * noise / np.sqrt(len(sightings)):    # too little probe motion to tell them apart
+        return None
+    with_needle = float(np.sum((residual - residual.mean(axis=0)) ** 2))
+    in_probe = np.array([s.in_probe for s in sightings])
+    with_probe = float(np.sum((in_probe - in_probe.mean(axis=0)) ** 2))
+    if with_probe * 4.0 > with_needle:
+        return None
+    return Rejection("IMAGE_FIXED", f"moves with the probe, not with the needle, over the last {len(sightings)} "
+                     f"sightings (probe spread {spread * 1e3:.2f} mm): fixed in the image, not the tip", spread)
 
 
 def out_of_plane(tip_elevation: float, elevation_sigma: float, plane: float, half_slice: float) -> Optional[Rejection]:

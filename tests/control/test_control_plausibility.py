@@ -275,3 +275,29 @@ def test_the_safety_layer_blocks_the_needle_past_the_budget_on_its_own():
     monitor.reset(0.0, start)
     verdict = monitor.check_commands(0.004, Mode.INSERT, command, estimate_at(0.03, 0.03), 0.004)
     assert not verdict.faults
+
+
+def test_a_box_fixed_in_the_image_is_told_from_the_tip_by_the_probes_motion():
+    """While the probe sweeps (0.5 mm sine in x) over 31 sightings with 0.45 mm tracker noise, a tip
+    that stays with the needle keeps its residual and is never taken for a box stuck in the image;
+    a box stuck in the image keeps its position in the probe's frame and is; with the probe still,
+    nothing can be told."""
+    from needle.control.plausibility import Sighting, fixed_in_image
+    rng = np.random.default_rng(4)
+    noise = 0.45e-3
+    t = np.arange(31) / 30.0
+    probe = np.stack([0.5e-3 * np.sin(2 * np.pi * t), np.zeros_like(t)], axis=1)
+    tip = np.array([0.01, 0.02])
+    flagged_tips = 0
+    for trial in range(50):
+        scatter = rng.normal(0.0, noise, (31, 2))
+        seen = tip + scatter                                        # W: stays put
+        tips = tuple(Sighting(t[i], seen[i] - tip, seen[i] - probe[i], probe[i]) for i in range(31))
+        flagged_tips += fixed_in_image(tips, noise) is not None
+        stuck = probe + np.array([0.005, 0.015]) + rng.normal(0.0, 0.05e-3, (31, 2))   # W: moves with the probe
+        boxes = tuple(Sighting(t[i], stuck[i] - tip, stuck[i] - probe[i], probe[i]) for i in range(31))
+        rejection = fixed_in_image(boxes, noise)
+        assert rejection is not None and rejection.code == "IMAGE_FIXED"
+    assert flagged_tips == 0
+    still = tuple(Sighting(t[i], np.zeros(2), np.zeros(2), np.zeros(2)) for i in range(31))
+    assert fixed_in_image(still, noise) is None
