@@ -12,7 +12,9 @@
   the needle advances (a false lock on the shaft or on tissue) accounts only for the depth at which
   it last moved with the needle, by the same progress rule as the fused estimator's
   (plausibility.ProgressReference), so the needle stops within the blind-advance budget instead of
-  driving on towards its depth limit.
+  driving on towards its depth limit. That check discounts the tissue motion the image shows (at the
+  prior coupling, control/tissue_motion.py), or breathing would read as the tip falling behind; the
+  tip it reports does not follow the tissue.
 Both offer what ControlLoop uses of TipEstimator: add_encoder, add_observation, estimate, status.
 """
 from __future__ import annotations
@@ -27,6 +29,7 @@ from needle.control.encoder_history import EncoderHistory
 from needle.control.estimator import ObservationResult, Outcome
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
 from needle.control.plausibility import ProgressReference, TipRegion
+from needle.control.tissue_motion import TissueMotion
 from needle.types import AXES, StateEstimate, TrackingStatus
 from needle.errors import DataError
 from needle.events import Event
@@ -89,6 +92,10 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._region = TipRegion(self.config)
         self._reference = ProgressReference()
         self._lag = AxialLag(self.config.needle.axial_lag_time)
+        self._tissue = TissueMotion(self.config.tissue)
+
+    def add_tissue_motion(self, t: float, displacement) -> None:
+        self._tissue.add(t, displacement)
 
     def add_observation(self, obs, now: float | None = None) -> ObservationResult:
         self._ready()
@@ -103,7 +110,7 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._tip, self._t_seen, self._misses = tip, obs.t_acquired, 0
         depth, rate = self.encoders.at("needle", obs.t_acquired)
         lag = self._lag.update(obs.t_acquired, rate)
-        offset = self._region.along_path_offset(tip, depth, lag)
+        offset = self._region.along_path_offset(tip - self._tissue.tip_shift(obs.t_acquired), depth, lag)
         drift = self._region.offset_drift(depth)
         behind = self._reference.behind(offset, depth, drift)
         self._reference = self._reference.follow(offset, depth, drift)
