@@ -145,18 +145,6 @@ class ConvXCorr(nn.Module):
         self.hz = config.template_feat
         self.motion = nn.Linear(config.inner, config.inner) if config.motion_tokens else None
 
-    def _gather(self, per_token: torch.Tensor, sequences: int) -> torch.Tensor:
-        """(B, K or 1, ch, L_pool) -> (B, S, K, ch, L): each sequence's tokens, in scan order.
-
-        One gather along the token axis over broadcast views writes the scan's layout directly; advanced
-        indexing (tensor[..., index]) put the index dimensions first and needed a permuted copy after it,
-        several times slower per frame for the same values."""
-        batch, _, channels, pool_size = per_token.shape
-        shape = (batch, sequences, self.K, channels)
-        index = self.pool_index.view(1, sequences, self.K, 1, -1)
-        return torch.gather(per_token.unsqueeze(1).expand(*shape, pool_size), 4,
-                            index.expand(*shape, index.shape[-1]))
-
     def forward(self, x: torch.Tensor, z: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
         batch, channels, height, width = x.shape
         kernel = z.reshape(batch * channels, 1, self.hz, self.hz)
