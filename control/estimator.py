@@ -367,17 +367,18 @@ class TipEstimator:
         g = self.imaging.geometry
         depth = self.encoders.at("needle", obs.t_acquired)[0]
         lag = self.lag_at(obs.t_acquired)
-        self._residuals[id(obs)] = (obs.t_acquired, depth, seen - self.needle.kinematic_tip(depth - lag))
+        lagged_tip = self.needle.kinematic_tip(depth - lag)
+        self._residuals[id(obs)] = (obs.t_acquired, depth, seen - lagged_tip)
         half_slice = self.imaging.slice_thickness / 2.0
         noise = 3.0 * self.cfg.pixel_sigma * max(g.spacing_x, g.spacing_z)
         rejection = (self.region.check(z_rest, half_slice, depth, lag, noise)
                      or out_of_plane(float(state.x[1]), float(np.sqrt(max(state.P[1, 1], 0.0))), pose.y, half_slice))
         if rejection is not None:
             return self._reject(state, obs, rejection)
-        residual = (z_rest - self.needle.kinematic_tip(depth - lag))[[0, 2]]
-        sightings = tuple(s for s in state.sightings if obs.t_acquired - s.t <= IMAGE_FIXED_WINDOW)
-        state = replace(state, sightings=sightings + (Sighting(obs.t_acquired, residual, (z_rest - pose.position)[[0, 2]],
-                                                                          pose.position[[0, 2]]),))
+        probe_xz = pose.position[[0, 2]]
+        sighting_now = Sighting(obs.t_acquired, (z_rest - lagged_tip)[[0, 2]], z_rest[[0, 2]] - probe_xz, probe_xz)
+        recent = tuple(s for s in state.sightings if obs.t_acquired - s.t <= IMAGE_FIXED_WINDOW)
+        state = replace(state, sightings=recent + (sighting_now,))
         scale = (self.cfg.pixel_sigma / max(obs.confidence, 1e-3)) ** 2
         probe_var = self.cfg.encoder_position_sigma ** 2
         R = np.diag([scale * g.spacing_x ** 2 + probe_var, self._var_slice + probe_var,

@@ -280,7 +280,7 @@ class SafetyMonitor:
         if depth is not None:
             band = self._region.band(depth, self._largest_lag)
             needle = self._region.needle
-            cut = float((np.asarray(estimate.tip_position) - needle.entry_point) @ needle.direction)
+            cut = needle.along_path_distance(needle.entry_point, estimate.tip_position)   # the estimate's cut length
             if band.shortest - cut > self._blind_allowance:
                 return True, (f"the tip estimate is {(band.shortest - cut) * 1e3:.2f} mm behind the shortest cut the "
                               f"tip can have at depth {depth * 1e3:.2f} mm (budget {sup.blind_advance * 1e3:.2f} mm): "
