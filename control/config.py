@@ -181,6 +181,11 @@ class SupervisorConfig(StrictModel):
     search_amplitude: Vector3 = Field((4e-3, 4e-3, 0.0),
                                       description="largest sweep around the predicted tip (lateral, elevation, -), m")
     search_period: float = Field(2.0, gt=0, description="one elevation sweep, s")
+    held_elevation_speed: float = Field(0.2e-3, ge=0,
+                                        description="how fast the hidden tip of a held needle may move in elevation "
+                                                    "against the probe (tissue and probe motion the image does not "
+                                                    "show); a search for a tip lost well inside the slice widens at "
+                                                    "this speed for half the search timeout, m/s")
     approach_distance: float = Field(2e-3, ge=0,
                                      description="within this along-path distance of the target the needle slows "
                                                  "down in proportion (0: no slow-down), m")

@@ -23,6 +23,8 @@ starts its sweep on the side the drift points to, and as wide as the tip's eleva
 it was last tracked (SEARCH_START_SIGMAS of it, at most the slice half-width), widening with time: the
 needle stands still in SEARCH, so a tip tracked within 0.1 mm of the plane until it vanished is still
 there (an occluder, a shadow) and a sweep that starts a whole half-slice out only takes the beam off it.
+Such a tip, lost well inside the slice, is searched for close to the plane for half the search timeout
+(the sweep widening only at `held_elevation_speed`), then as widely as any other.
 """
 from __future__ import annotations
 
@@ -154,6 +156,8 @@ class Supervisor:
         self._drift = 0.0          # the estimate's elevation drift per metre of insertion, m/m
         self._search_side = 1.0    # +1: the sweep goes to +y first
         self._elevation_sigma: Optional[float] = None   # the tip's elevation 1-sigma while last tracked, m
+        self._elevation_offset = 0.0   # the tracked tip's distance from the imaging plane while last tracked, m
+        self._loss_in_slice = False    # the tip was lost well inside the slice: the elevation is not why
         self._search_start = config.probe.slice_thickness / 2.0   # elevation sweep amplitude at its start, m
         self.target = np.asarray(self.cfg.target, float)
         self.mode = Mode.IDLE
@@ -187,6 +191,8 @@ class Supervisor:
             self._drift = float(estimate.elevation_drift)
             if estimate.status is TrackingStatus.TRACKING:
                 self._elevation_sigma = float(estimate.sigma[1])
+                plane = self.config.probe.home[1] + stages.position["probe_y"]
+                self._elevation_offset = abs(float(estimate.tip_position[1]) - plane)
         for trigger in self._triggers(t, stages, estimate):
             self._fire(t, trigger)
         return self.intent(t, stages, estimate)
@@ -209,6 +215,10 @@ class Supervisor:
             half_slice = self.config.probe.slice_thickness / 2.0
             self._search_start = half_slice if self._elevation_sigma is None else \
                 min(half_slice, SEARCH_START_SIGMAS * self._elevation_sigma)
+            # where the tip was (with 99.7 %) when last tracked lies inside the slice: it vanished for
+            # another reason (an occluder, a shadow, the tracker) and, with the needle held, is still there
+            self._loss_in_slice = self._elevation_sigma is not None and \
+                self._elevation_offset + SEARCH_START_SIGMAS * self._elevation_sigma < half_slice
         self._emit(Event(t, SOURCE, "MODE_CHANGE", f"{old.value} -> {new.value} ({trigger.value})",
                          Severity.WARNING if new in (Mode.TRACKING_LOST, Mode.FAULT, Mode.QUICK_STOP)
                          else Severity.INFO, {"from": old.value, "to": new.value, "trigger": trigger.value}))
@@ -431,12 +441,20 @@ class Supervisor:
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
         """Sweep around the predicted tip: elevation back and forth (first to the side the drift points
         to) with an amplitude that grows from the tip's elevation uncertainty when it was last tracked
-        (at most the slice half-width) to the configured maximum, lateral at half that rate."""
-        amp_x, amp_y, _ = self.cfg.search_amplitude
-        period = self.cfg.search_period
+        (at most the slice half-width) to the configured maximum over two periods, lateral in step.
+        A tip lost well inside the slice (`_loss_in_slice`) did not leave it, and under the held needle
+        it moves only as fast as `held_elevation_speed` allows: the sweep widens at that speed for the
+        first half of the search timeout (keeping the beam on the tip for when the occluder goes) and
+        only then, in case the elevation was wrong after all, to the maximum."""
+        cfg = self.cfg
+        amp_x, amp_y, _ = cfg.search_amplitude
+        period = cfg.search_period
         start = self._search_start
-        growth = np.clip(tau / (2.0 * period), 0.0, 1.0)
-        ay = start + (amp_y - start) * growth if amp_y > start else amp_y * np.ones_like(tau)
-        ax = amp_x * growth
+        delay = 0.5 * cfg.search_timeout if self._loss_in_slice else 0.0
+        speed = cfg.held_elevation_speed if self._loss_in_slice else 0.0
+        held = np.minimum(start + speed * np.minimum(tau, delay), max(amp_y, start))
+        growth = np.clip((tau - delay) / (2.0 * period), 0.0, 1.0)
+        ay = held + (amp_y - held) * growth if amp_y > start else amp_y * np.ones_like(tau)
+        ax = amp_x * ((ay - start) / (amp_y - start) if amp_y > start else growth)
         phase = 2.0 * np.pi * tau / period
         return np.stack([ax * np.sin(0.5 * phase), self._search_side * ay * np.sin(phase)], axis=1)

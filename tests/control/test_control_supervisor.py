@@ -190,17 +190,50 @@ def _sweep_amplitude(sup, start, end):
     return float(np.abs(sup.search_offsets(np.arange(start, end, 0.01))[:, 1]).max())
 
 
+def _searching_after_tracking(sigma: float, offset: float = 0.0) -> Supervisor:
+    """A supervisor that tracked the tip `offset` off the imaging plane with elevation 1-sigma `sigma`,
+    then lost it and is searching."""
+    sup = in_mode(Mode.TRACKING_LOST)
+    tip = kinematic_tip(0.02) + np.array([0.0, offset, 0.0])
+    tracked = StateEstimate(1.0, tip, np.zeros(3), np.diag([1e-8, sigma ** 2, 1e-8]),
+                            TrackingStatus.TRACKING, confirmed_depth=1.0)
+    sup.step(1.0, stages(needle=0.02), tracked)
+    lost = estimate(1.1, tip, sigma=3e-3, status=TrackingStatus.LOST)
+    sup.step(1.1, stages(needle=0.02), lost)
+    assert sup.mode is Mode.SEARCH
+    return sup
+
+
 @pytest.mark.parametrize("sigma, within", [(5e-5, 3 * 5e-5), (2e-3, CFG.probe.slice_thickness / 2)])
 def test_search_starts_as_wide_as_the_tips_elevation_was_uncertain(sigma, within):
     """A tip tracked close to the plane until it vanished (an occluder) is searched for close to the plane
-    first; one whose elevation was uncertain, a half-slice out at once; both widen with time."""
-    sup = in_mode(Mode.TRACKING_LOST)
-    tracked = StateEstimate(1.0, kinematic_tip(0.02), np.zeros(3), np.diag([1e-8, sigma ** 2, 1e-8]),
-                            TrackingStatus.TRACKING, confirmed_depth=1.0)
-    sup.step(1.0, stages(needle=0.02), tracked)
-    lost = estimate(1.1, kinematic_tip(0.02), sigma=3e-3, status=TrackingStatus.LOST)
-    sup.step(1.1, stages(needle=0.02), lost)
-    assert sup.mode is Mode.SEARCH
+    first; one whose elevation was uncertain, a half-slice out at once."""
+    sup = _searching_after_tracking(sigma)
     growth = (CFG.supervisor.search_amplitude[1] - within) * 0.5 / (2 * CFG.supervisor.search_period)
     assert within * 0.9 < _sweep_amplitude(sup, 0.0, 0.5) <= within + growth + 1e-9
+
+
+def test_a_tip_whose_elevation_was_uncertain_is_searched_for_ever_wider_at_once():
+    sup = _searching_after_tracking(2e-3)
     assert _sweep_amplitude(sup, 3.0, 4.0) > CFG.probe.slice_thickness / 2
+
+
+@pytest.mark.parametrize("offset", [0.0, -0.3e-3])
+def test_a_tip_lost_well_inside_the_slice_is_kept_in_the_beam_for_half_the_search_timeout(offset):
+    """Under the held needle a tip that vanished well inside the slice (an occluder) is still there: the
+    sweep widens only at held_elevation_speed for half the search timeout, then to the full amplitude."""
+    sup = _searching_after_tracking(5e-5, offset)
+    cfg = CFG.supervisor
+    half = 0.5 * cfg.search_timeout
+    for end in (1.0, 2.5, half):
+        assert _sweep_amplitude(sup, 0.0, end) <= 3 * 5e-5 + cfg.held_elevation_speed * end + 1e-9
+    assert abs(sup.search_offsets(np.arange(0.0, half, 0.01))[:, 0]).max() < cfg.search_amplitude[0] / 2
+    later = _sweep_amplitude(sup, half + 2 * cfg.search_period, half + 3 * cfg.search_period)
+    assert later > 0.9 * cfg.search_amplitude[1]
+
+
+def test_a_tip_lost_at_the_edge_of_the_slice_is_searched_for_widely_at_once():
+    """Tracked near the slice edge when it vanished: it may have left the slice, so no slow start."""
+    half_slice = CFG.probe.slice_thickness / 2
+    sup = _searching_after_tracking(1e-4, offset=half_slice - 2e-4)
+    assert _sweep_amplitude(sup, 3.0, 4.0) > half_slice
