@@ -52,3 +52,18 @@ def test_importing_the_package_loads_no_bare_folder_module():
             f"print(sorted(m for m in sys.modules if m.split('.')[0] in {FOLDERS!r}))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_non_editable_install_carries_the_data_folders():
+    """`pip install .` (not only the editable `make setup`) must carry the shipped checkpoints, the
+    scenario suites and the recipes: they sit in folders without an __init__.py."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("needle_setup", ROOT / "setup.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)          # not __main__: defines _packages, runs no setup()
+    packages = set(module._packages())
+    for data in ("needle.perception.checkpoints", "needle.scenarios.suites", "needle.perception.training.experiments",
+                 "needle.perception.training.campaigns", "needle.perception.evaluation.settings"):
+        assert data in packages
+    assert not [p for p in packages if "candidates" in p or "__pycache__" in p]
