@@ -52,11 +52,14 @@ class ElevationConfig(StrictModel):
     min_sigma: float = Field(0.03e-3, gt=0, description="least 1-sigma of one fix, m")
     dither_amplitude: float = Field(0.1e-3, ge=0, description="probe elevation dither while inserting, m")
     dither_period: float = Field(1.0, gt=0, description="s")
-    max_axis_elevation: float = Field(0.2, ge=0, le=1,
+    max_axis_elevation: float = Field(1.0, ge=0, le=1,
                                       description="echoes locate the tip only while the calibrated insertion axis "
                                                   "is this close to the imaging plane (|elevation component| of its "
-                                                  "unit direction, 0.2 ~ 12 deg): further out of plane the plane cuts "
-                                                  "the shaft behind the tip, whose echo does not peak at the tip")
+                                                  "unit direction; 1: at any angle). The echo is the brightest spot "
+                                                  "within 5 px of the tracked tip, so a crossing needle's shaft, cut "
+                                                  "by the slice behind the tip, enters it only when the plane is "
+                                                  "close to the tip; lower this (0.2 ~ 12 deg) for a scanner on which "
+                                                  "that cut outshines the tip")
     drift_travel: float = Field(8e-3, gt=0, description="insertion over which the drift rate is fitted, m")
     drift_min_travel: float = Field(3e-3, gt=0, description="least insertion spanned by the fixes of a drift fit, m")
     drift_significance: float = Field(2.0, gt=0,
@@ -90,9 +93,10 @@ class DriftFix:
 
 
 def echo_locates_tip(direction: np.ndarray, cfg: ElevationConfig) -> bool:
-    """Whether the echo's elevation profile peaks at the tip for a needle inserted along `direction`
-    (unit, W): near the imaging plane the tip is the end of a line lying in the slice; crossing the
-    plane, the slice meets the shaft wherever it passes behind the tip."""
+    """Whether the echo's elevation profile is taken to peak at the tip for a needle inserted along
+    `direction` (unit, W): near the imaging plane the tip is the end of a line lying in the slice;
+    crossing the plane, the slice also meets the shaft wherever it passes behind the tip, which the
+    echo (measured within a few px of the tracked tip) sees only near the tip's own elevation."""
     return abs(float(np.asarray(direction, float)[1])) <= cfg.max_axis_elevation
 
 

@@ -152,16 +152,19 @@ def test_elevation_settings_come_from_the_scenario_and_bad_ones_are_refused():
         assert "\n" not in message.strip() and words in message and "t.toml" in message
 
 
-def test_no_echo_elevation_or_dither_for_a_needle_crossing_the_plane():
-    """Out of plane the slice cuts the shaft behind the tip: the echo does not peak at the tip, so
-    neither the fit nor the dither is used."""
+def test_the_echo_elevation_and_dither_for_a_needle_crossing_the_plane_follow_max_axis_elevation():
+    """By default the echo locates the tip at any axis angle (it is measured within a few px of the
+    tracked tip); a scanner on which the shaft's cut outshines the tip lowers max_axis_elevation, and a
+    needle crossing the plane steeper than that gets neither the fit nor the dither."""
     import math
     base = ControlConfig()
-    crossing = base.model_copy(update={"needle": base.needle.model_copy(
-        update={"direction": (0.0, math.cos(math.radians(30)), math.sin(math.radians(30)))})})
-    sup = Supervisor(crossing)
-    sup.mode = Mode.INSERT
-    offsets = sup.step(1.0, _stages(needle_velocity=0.002), _estimate(1.0, 0.0)).probe_offsets[:, 1]
-    assert np.all(offsets == 0.0)
-    est = TipEstimator(crossing)
-    assert not est._echo_elevation and TipEstimator(base)._echo_elevation
+    direction = (0.0, math.cos(math.radians(30)), math.sin(math.radians(30)))
+    crossing = base.model_copy(update={"needle": base.needle.model_copy(update={"direction": direction})})
+    strict = crossing.model_copy(update={"elevation": base.elevation.model_copy(update={"max_axis_elevation": 0.2})})
+    for config, used in ((crossing, True), (strict, False)):
+        sup = Supervisor(config)
+        sup.mode = Mode.INSERT
+        offsets = sup.step(1.0, _stages(needle_velocity=0.002), _estimate(1.0, 0.0)).probe_offsets[:, 1]
+        assert bool(np.any(offsets != 0.0)) is used
+        assert TipEstimator(config)._echo_elevation is used
+    assert TipEstimator(base)._echo_elevation
