@@ -39,7 +39,7 @@ from needle.geometry import ImageGeometry
 
 from needle.control.config import ControlConfig
 from needle.control.elevation import dither, echo_locates_tip
-from needle.control.kinematics import AxialLag, NeedleModel, braking_distance
+from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel, braking_distance
 from needle.control.reachability import Workspace
 from needle.types import StateEstimate, TrackingStatus
 
@@ -151,6 +151,7 @@ class Supervisor:
         self.cfg = config.supervisor
         self.elevation = config.elevation
         self.needle = NeedleModel.from_config(config.needle)
+        self._imaging = ImagingModel.from_config(config.probe, geometry)
         # the probe dithers only where the echo locates the tip (a needle near the imaging plane)
         self._dither = echo_locates_tip(self.needle.direction, self.elevation)
         self._drift = 0.0          # the estimate's elevation drift per metre of insertion, m/m
@@ -191,8 +192,8 @@ class Supervisor:
             self._drift = float(estimate.elevation_drift)
             if estimate.status is TrackingStatus.TRACKING:
                 self._elevation_sigma = float(estimate.sigma[1])
-                plane = self.config.probe.home[1] + stages.position["probe_y"]
-                self._elevation_offset = abs(float(estimate.tip_position[1]) - plane)
+                pose = self._imaging.probe_pose(*(stages.position[a] for a in ("probe_x", "probe_y", "probe_z")))
+                self._elevation_offset = abs(self._imaging.plane_offsets(estimate.tip_position, pose)[1])
         for trigger in self._triggers(t, stages, estimate):
             self._fire(t, trigger)
         return self.intent(t, stages, estimate)
