@@ -100,6 +100,9 @@ class EstimatorConfig(StrictModel):
     lost_after_silence: float = Field(0.5, gt=0, description="no accepted observation for this long -> lost, s")
     initial_offset_sigma: Vector3 = Field((3e-3, 1.0e-3, 3e-3), description="prior offset sigma per axis, m")
     initial_velocity_sigma: float = Field(5e-3, gt=0, description="m/s")
+    slip_window: int = Field(3, ge=0, le=30,
+                             description="observations a forward stick-slip step is tested over "
+                                         "(control/slip.py); 0: no slip detection")
 
     @model_validator(mode="after")
     def _history(self) -> "EstimatorConfig":

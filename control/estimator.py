@@ -42,6 +42,10 @@ on a fixed point falls behind one millimetre per millimetre of insertion). The s
 needle advance at most `supervisor.blind_advance` past that depth; an observation that has fallen
 behind by more is rejected (NO_PROGRESS). Rejections are events with their reason.
 
+Stick-slip: the offset's random walk follows a tip that jumps forward when the tissue gives only
+slowly; a confirmed observation whose along-axis innovation steps forward (control/slip.py) first
+widens the tip and its offset along the axis by it (TIP_SLIP), so it is followed at once.
+
 Latency: each observation is applied at its acquisition time. Accepted, gated and missed
 observations are kept (with the filter state after each) for `max_observation_age`; a late one is
 inserted in time order and the ones after it are replayed from the state before it, so the result
@@ -70,6 +74,7 @@ from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_loc
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
+from needle.control.slip import SlipState, detect_slip, widen_along
 from needle.control.plausibility import (IMAGE_FIXED_WINDOW, ProgressReference, Rejection, Sighting, TipRegion,
                                          fixed_in_image, out_of_plane)
 
@@ -119,10 +124,14 @@ class _FilterState:
     drift: float = 0.0                   # elevation drift per metre of insertion, m/m
     elevation_fixed: bool = False        # the last fused observation had an elevation fix
     sightings: tuple = ()                # Sightings of the last IMAGE_FIXED_WINDOW s (plausibility.fixed_in_image)
+    slip: SlipState = SlipState()        # along-axis innovations of the confirmed track (control/slip.py)
 
 
 NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
 OFFSET_SMOOTHING = 0.2      # weight of a new observation in the smoothed along-path offset
+# a slip's jump across the calibrated axis per unit along it: the path's tangent is within a few degrees
+# of the axis (calibration, bending), 0.25 ~ 14 deg leaves room for the tracker's own error
+ACROSS_SLIP = 0.25
 
 
 @dataclass(frozen=True)
@@ -168,6 +177,14 @@ class TipEstimator:
         self.tissue = TissueMotion(config.tissue)
         self._residuals: dict[int, tuple] = {}         # (t, depth, residual) of a fused observation, for the coupling
         self._was_confirmed = False
+        # forward stick-slip test (control/slip.py): along the axis as the image shows it
+        axis_in_image = self.needle.direction[[0, 2]]
+        self._axis_in_image_norm = float(np.linalg.norm(axis_in_image))
+        self._axis_in_image = axis_in_image / max(self._axis_in_image_norm, 1e-9)
+        self._slip_threshold = float(chi2.ppf(self.cfg.gate_probability, df=1))
+        # half a pixel: a tracker that repeats its box must not make every sub-pixel change a slip
+        self._slip_floor = (0.5 * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)) ** 2
+        self._slips: dict[int, float] = {}            # forward step the slip test found at an observation, m
 
     # ----------------------------------------------------------------- inputs
     def add_encoder(self, sample: EncoderSample) -> None:
@@ -231,7 +248,13 @@ class TipEstimator:
             self._emit(Event(now, SOURCE, "TIP_CONFIRMED",
                              f"tip confirmed by {self.pcfg.confirm_observations} consistent observations "
                              f"(at {obs.t_acquired:.3f} s)", Severity.INFO))
+        step = self._slips.pop(id(obs), None)
+        if outcome is Outcome.ACCEPTED and step is not None:
+            self._emit(Event(now, SOURCE, "TIP_SLIP",
+                             f"the tip slipped forward (at {obs.t_acquired:.3f} s): the estimate follows the "
+                             f"observation {step * 1e3:.2f} mm ahead of it", Severity.INFO, {"step_m": step}))
         self._was_confirmed = state.confirmed
+        self._slips.clear()
         self._rejections.clear()
         self._residuals.clear()
         return ObservationResult(outcome, d2, len(later), rejection)
@@ -383,6 +406,7 @@ class TipEstimator:
         probe_var = self.cfg.encoder_position_sigma ** 2
         R = np.diag([scale * g.spacing_x ** 2 + probe_var, self._var_slice + probe_var,
                      scale * g.spacing_z ** 2 + probe_var])
+        state = self._follow_slip(state, obs, z_rest, R)
         # gate on the two coordinates the image measures (x, z), before any update
         rows = [0, 2]
         innovation = z_rest[rows] - state.x[rows]
@@ -446,6 +470,39 @@ class TipEstimator:
                         reference=reference, confirmed_depth=depth - max(0.0, behind), echoes=echoes,
                         pending_echoes=(), elevation_fixed=fixed, **elevation),
                 d2, Outcome.ACCEPTED)
+
+    def _follow_slip(self, state: _FilterState, obs: TipObservation, z_rest: np.ndarray,
+                     R: np.ndarray) -> _FilterState:
+        """Test the confirmed track's along-axis innovation for a forward stick-slip (control/slip.py); on
+        one, widen the tip and its offset along the axis by the innovation, capped at the calibrated slip
+        allowance, so this observation is followed at once instead of over half a second."""
+        if not state.confirmed or self.cfg.slip_window == 0 or self._axis_in_image_norm < 0.2:
+            # a new track starts a new test; a needle across the plane shows too little of its axis
+            return replace(state, slip=SlipState((), state.slip.variance)) if state.slip.innovations else state
+        rows = [0, 2]
+        u = self._axis_in_image
+        across = np.array([-u[1], u[0]])
+        residual = z_rest[rows] - state.x[rows]
+        innovation = float(u @ residual)
+        variance = float(u @ (state.P[np.ix_(rows, rows)] + R[np.ix_(rows, rows)]) @ u)
+        detection = detect_slip(state.slip, innovation, variance, self._slip_floor, self._slip_threshold,
+                                self.cfg.slip_window)
+        state = replace(state, slip=detection.state)
+        if detection.rise is None or innovation <= 0.0:
+            return state
+        # a slip moves the tip along its path: a jump more than a quarter as far across it as along
+        # (beyond the noise), or further than slips go, is something else (a bent needle, a detection
+        # elsewhere) and meets the gate as it is
+        noise = 3.0 * np.sqrt(2.0 * detection.variance)
+        if (abs(float(across @ residual)) > ACROSS_SLIP * innovation + noise
+                or innovation / self._axis_in_image_norm > self.pcfg.slip_allowance + noise):
+            return state
+        # the estimate was ahead of the sticking tip by some of the rise: widen by what is left of it
+        step = min(innovation / self._axis_in_image_norm, self.pcfg.slip_allowance)
+        P = state.P.copy()
+        widen_along(P, self.needle.direction, step ** 2, _P, _B)
+        self._slips[id(obs)] = step
+        return replace(state, P=P)
 
     @staticmethod
     def _echo_sample(obs: TipObservation, z_world: np.ndarray, depth: float) -> tuple:
