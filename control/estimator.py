@@ -42,6 +42,9 @@ on a fixed point falls behind one millimetre per millimetre of insertion). The s
 needle advance at most `supervisor.blind_advance` past that depth; an observation that has fallen
 behind by more is rejected (NO_PROGRESS). Rejections are events with their reason.
 
+Measurement noise: the gate uses the configured pixel_sigma / confidence; the update weighs an
+accepted observation by the smaller of that and the innovations' measured scatter (control/scatter.py).
+
 Stick-slip: the offset's random walk follows a tip that jumps forward when the tissue gives only
 slowly; a confirmed observation whose along-axis innovation steps forward (control/slip.py) first
 widens the tip and its offset along the axis by it (TIP_SLIP), so it is followed at once.
@@ -74,7 +77,8 @@ from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_loc
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
-from needle.control.slip import SlipState, detect_slip, widen_along
+from needle.control.scatter import InnovationScatter
+from needle.control.slip import detect_slip, widen_along
 from needle.control.plausibility import (IMAGE_FIXED_WINDOW, ProgressReference, Rejection, Sighting, TipRegion,
                                          fixed_in_image, out_of_plane)
 
@@ -124,7 +128,8 @@ class _FilterState:
     drift: float = 0.0                   # elevation drift per metre of insertion, m/m
     elevation_fixed: bool = False        # the last fused observation had an elevation fix
     sightings: tuple = ()                # Sightings of the last IMAGE_FIXED_WINDOW s (plausibility.fixed_in_image)
-    slip: SlipState = SlipState()        # along-axis innovations of the confirmed track (control/slip.py)
+    slip_innovations: tuple = ()         # last along-axis innovations of the confirmed track (control/slip.py)
+    scatter: InnovationScatter = InnovationScatter()   # the fused innovations' measured scatter (control/scatter.py)
 
 
 NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
@@ -182,8 +187,9 @@ class TipEstimator:
         self._axis_in_image_norm = float(np.linalg.norm(axis_in_image))
         self._axis_in_image = axis_in_image / max(self._axis_in_image_norm, 1e-9)
         self._slip_threshold = float(chi2.ppf(self.cfg.gate_probability, df=1))
-        # half a pixel: a tracker that repeats its box must not make every sub-pixel change a slip
-        self._slip_floor = (0.5 * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)) ** 2
+        # half a pixel: no tracker is trusted finer, and one that repeats its box must not make every
+        # sub-pixel change a slip
+        self._scatter_floor = (0.5 * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)) ** 2
         self._slips: dict[int, float] = {}            # forward step the slip test found at an observation, m
 
     # ----------------------------------------------------------------- inputs
@@ -406,10 +412,10 @@ class TipEstimator:
         probe_var = self.cfg.encoder_position_sigma ** 2
         R = np.diag([scale * g.spacing_x ** 2 + probe_var, self._var_slice + probe_var,
                      scale * g.spacing_z ** 2 + probe_var])
-        state = self._follow_slip(state, obs, z_rest, R)
         # gate on the two coordinates the image measures (x, z), before any update
         rows = [0, 2]
         innovation = z_rest[rows] - state.x[rows]
+        state = self._follow_slip(state, obs, innovation, R)
         S = state.P[np.ix_(rows, rows)] + R[np.ix_(rows, rows)]
         d2 = float(innovation @ np.linalg.solve(S, innovation))
         if not d2 <= self.gate:
@@ -462,43 +468,60 @@ class TipEstimator:
             z[1] = fix.y
             R[1, 1] = fix.variance
             floor = min(floor, fix.variance) if state.elevation_fixed else fix.variance
-        x, P = kf_update(state.x, state.P, z, R, self._H_img)
+        x, P = kf_update(state.x, state.P, z, self._weighed(R, state.scatter, obs.confidence), self._H_img)
         self._widen_axis(P, 1, floor)
         del elevation["fix"]
+        # a slip's jump is not the tracker's noise
+        scatter = state.scatter.restart() if id(obs) in self._slips else state.scatter.add(innovation)
         return (replace(state, x=x, P=P, rejections=0, misses=0, last_accept=obs.t_acquired, lost_widened=False,
+                        scatter=scatter,
                         confirmed=True, streak=0, candidate=sighting, candidate_offset=None, offset=smoothed,
                         reference=reference, confirmed_depth=depth - max(0.0, behind), echoes=echoes,
                         pending_echoes=(), elevation_fixed=fixed, **elevation),
                 d2, Outcome.ACCEPTED)
 
-    def _follow_slip(self, state: _FilterState, obs: TipObservation, z_rest: np.ndarray,
+    def _weighed(self, R: np.ndarray, scatter: InnovationScatter, confidence: float) -> np.ndarray:
+        """The noise an accepted observation is fused with: in x and z the smaller of the configured
+        one and the innovations' measured scatter (control/scatter.py), floored at half a pixel and
+        scaled by 1 / confidence^2 like the configured one. The gate keeps the configured noise."""
+        measured = scatter.matrix()
+        if measured is None:
+            return R
+        R = R.copy()
+        for k, i in ((0, 0), (2, 1)):
+            R[k, k] = min(R[k, k], max(float(measured[i, i]), self._scatter_floor) / max(confidence, 1e-3) ** 2)
+        return R
+
+    def _follow_slip(self, state: _FilterState, obs: TipObservation, innovation: np.ndarray,
                      R: np.ndarray) -> _FilterState:
         """Test the confirmed track's along-axis innovation for a forward stick-slip (control/slip.py); on
         one, widen the tip and its offset along the axis by the innovation, capped at the calibrated slip
         allowance, so this observation is followed at once instead of over half a second."""
         if not state.confirmed or self.cfg.slip_window == 0 or self._axis_in_image_norm < 0.2:
             # a new track starts a new test; a needle across the plane shows too little of its axis
-            return replace(state, slip=SlipState((), state.slip.variance)) if state.slip.innovations else state
+            if state.confirmed or not (state.slip_innovations or state.scatter.last is not None):
+                return state
+            return replace(state, slip_innovations=(), scatter=state.scatter.restart())
         rows = [0, 2]
         u = self._axis_in_image
         across = np.array([-u[1], u[0]])
-        residual = z_rest[rows] - state.x[rows]
-        innovation = float(u @ residual)
-        variance = float(u @ (state.P[np.ix_(rows, rows)] + R[np.ix_(rows, rows)]) @ u)
-        detection = detect_slip(state.slip, innovation, variance, self._slip_floor, self._slip_threshold,
-                                self.cfg.slip_window)
-        state = replace(state, slip=detection.state)
-        if detection.rise is None or innovation <= 0.0:
+        along = float(u @ innovation)
+        model = float(u @ (state.P[np.ix_(rows, rows)] + R[np.ix_(rows, rows)]) @ u)
+        measured = state.scatter.along(u)
+        variance = min(model, max(model if measured is None else measured, self._scatter_floor))
+        detection = detect_slip(state.slip_innovations, along, variance, self._slip_threshold, self.cfg.slip_window)
+        state = replace(state, slip_innovations=detection.innovations)
+        if detection.rise is None or along <= 0.0:
             return state
         # a slip moves the tip along its path: a jump more than a quarter as far across it as along
         # (beyond the noise), or further than slips go, is something else (a bent needle, a detection
         # elsewhere) and meets the gate as it is
-        noise = 3.0 * np.sqrt(2.0 * detection.variance)
-        if (abs(float(across @ residual)) > ACROSS_SLIP * innovation + noise
-                or innovation / self._axis_in_image_norm > self.pcfg.slip_allowance + noise):
+        noise = 3.0 * np.sqrt(2.0 * variance)
+        if (abs(float(across @ innovation)) > ACROSS_SLIP * along + noise
+                or along / self._axis_in_image_norm > self.pcfg.slip_allowance + noise):
             return state
         # the estimate was ahead of the sticking tip by some of the rise: widen by what is left of it
-        step = min(innovation / self._axis_in_image_norm, self.pcfg.slip_allowance)
+        step = min(along / self._axis_in_image_norm, self.pcfg.slip_allowance)
         P = state.P.copy()
         widen_along(P, self.needle.direction, step ** 2, _P, _B)
         self._slips[id(obs)] = step

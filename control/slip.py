@@ -3,7 +3,7 @@
 Friction holds the tip while the needle advances, then the tissue gives and the tip jumps forward by
 up to the slip the calibration insertion measured (`plausibility.slip_allowance`). The filter models
 the tip's offset from the encoder kinematics as a slow random walk, which is right between slips and
-wrong at them: after a 1.5 mm slip it takes about half a second to follow. While the tip sticks the
+wrong at them: after a 1.5 mm slip it took about half a second to follow. While the tip sticks the
 estimate runs ahead of it (the innovations along the axis drift negative); the slip then shows as a
 forward step of the innovation, whatever level it had. So the test is on the innovation's rise over
 the last j = 1..`window` observations,
@@ -11,14 +11,13 @@ the last j = 1..`window` observations,
     T_j = (nu_k - nu_(k-j))^2 / (2 s),  forward (a rise) only,
 
 against the one-degree-of-freedom chi-square quantile of the estimator's gate probability, and the
-innovation itself against the same (a slip leaves the tip ahead of the estimate, beyond the noise). The
-variance s is the smaller of the model's innovation variance and the innovations' own measured one:
-half the running mean of the squared successive differences, which a slowly drifting bias (the stick)
-hardly enters, floored at half a pixel so a tracker that repeats its box does not make every
-sub-pixel change a slip. The model's variance is built for a tracker far noisier than a good one is,
-and against it a 1.5 mm slip is barely two sigma. On a detection the estimator widens the tip and its
-offset together along the axis by the innovation (capped at the slip allowance), so the observation
-that showed the slip is followed at once.
+innovation itself against the same (a slip leaves the tip ahead of the estimate, beyond the noise).
+The variance s is the smaller of the model's innovation variance and the innovations' own measured
+scatter along the axis (control/scatter.py), floored at half a pixel so a tracker that repeats its
+box does not make every sub-pixel change a slip: the model's is built for a tracker far noisier than
+a good one is, and against it a 1.5 mm slip is barely two sigma. On a detection the estimator widens
+the tip and its offset together along the axis by the innovation (capped at the slip allowance), so
+the observation that showed the slip is followed at once.
 """
 from __future__ import annotations
 
@@ -27,40 +26,21 @@ from typing import Optional
 
 import numpy as np
 
-VARIANCE_WEIGHT = 1.0 / 30.0   # of a new difference in the running variance: about 1 s of frames at 30 fps
-
-
-@dataclass(frozen=True)
-class SlipState:
-    innovations: tuple = ()            # the last window + 1 along-axis innovations, newest last, m
-    variance: Optional[float] = None   # running half mean square of successive differences, m^2
-
 
 @dataclass(frozen=True)
 class SlipDetection:
-    state: SlipState
+    innovations: tuple                 # the last window + 1 along-axis innovations, newest last, m
     rise: Optional[float] = None       # the innovation's rise that was found to be a slip, m
-    variance: float = 0.0              # the innovation variance the test used, m^2
 
 
-def detect_slip(state: SlipState, innovation: float, model_variance: float, floor: float, threshold: float,
+def detect_slip(innovations: tuple, innovation: float, variance: float, threshold: float,
                 window: int) -> SlipDetection:
-    """Add one along-axis innovation (m, forward positive) and test its rise for a forward slip."""
-    measured = model_variance if state.variance is None else state.variance
-    variance = min(model_variance, max(measured, floor))
-    rises = [innovation - earlier for earlier in state.innovations[-window:]]
-    rise = max(rises, default=0.0)
-    recent = (state.innovations + (innovation,))[-(window + 1):]
-    # and a slip leaves the tip ahead of the estimate: the innovation itself is beyond the noise too
+    """Add one along-axis innovation (m, forward positive; `variance` its noise, m^2) and test its
+    rise for a forward slip."""
+    rise = max((innovation - earlier for earlier in innovations[-window:]), default=0.0)
     if rise > 0.0 and rise ** 2 / (2.0 * variance) > threshold and innovation ** 2 / variance > threshold:
-        # a step, not noise: leave the running variance alone; the estimate will follow it
-        return SlipDetection(SlipState((innovation,), state.variance), rise, variance)
-    if not state.innovations:
-        return SlipDetection(SlipState(recent, state.variance), None, variance)
-    half_square = 0.5 * (innovation - state.innovations[-1]) ** 2
-    updated = half_square if state.variance is None else \
-        state.variance + VARIANCE_WEIGHT * (half_square - state.variance)
-    return SlipDetection(SlipState(recent, updated), None, variance)
+        return SlipDetection((innovation,), rise)     # a new window starts at the slip
+    return SlipDetection((innovations + (innovation,))[-(window + 1):], None)
 
 
 def widen_along(P: np.ndarray, direction: np.ndarray, variance: float, p: slice, b: slice) -> None:
