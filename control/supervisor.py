@@ -47,6 +47,12 @@ SOURCE = "control.supervisor"
 # A search's first elevation sweep spans this many of the tip's elevation sigma while it was last
 # tracked (3: where the tip is with 99.7 % probability if the loss was not the elevation's).
 SEARCH_START_SIGMAS = 3.0
+# The needle advances again after a search only with at least this fraction of the blind-advance budget
+# left to spend (so it does not stop again at once: braking and one frame at insertion speed are a
+# few hundredths of it). Not half: a tip that friction holds while the occluder hid it is found with
+# most of a slip's deficit spent, and only advancing makes the tissue give (with half, the seed-1
+# stick-slip run searched 10 s on a tip it saw and stopped, TIP_UNCONFIRMED).
+RESUME_BUDGET_FRACTION = 0.25
 
 
 class Mode(str, Enum):
@@ -263,7 +269,7 @@ class Supervisor:
         elif mode is Mode.SEARCH:
             if (estimate is not None and estimate.status is TrackingStatus.TRACKING
                     and tip_sigma_max(estimate) <= cfg.max_tip_sigma
-                    and self.blind_travel(stages, estimate) <= cfg.blind_advance / 2.0):   # budget left: no chatter at its edge
+                    and self.blind_travel(stages, estimate) <= cfg.blind_advance * (1.0 - RESUME_BUDGET_FRACTION)):
                 fired.append(Trigger.REACQUIRED)
             elif t - self._entered > cfg.search_timeout:
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip after searching {cfg.search_timeout:.1f} s; "
@@ -351,7 +357,7 @@ class Supervisor:
 
     def _watch_budget(self, t: float, stages: StageState, estimate: StateEstimate) -> None:
         """The budget spent for search_timeout in all (however often the mode changes meanwhile) is a
-        named stop; it counts as restored once a confirmed tip accounts for half the budget again."""
+        named stop; it counts as restored once a confirmed tip leaves RESUME_BUDGET_FRACTION of it to spend again."""
         cfg = self.cfg
         if self.mode not in (Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH):
             self._blind_since, self._blind_logged = None, False
@@ -370,7 +376,7 @@ class Supervisor:
                 self._blind_logged = True
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip accounts for the needle's depth for "
                                  f"{cfg.search_timeout:.1f} s; the needle does not advance again", stages)
-        elif travel <= cfg.blind_advance / 2.0:
+        elif travel <= cfg.blind_advance * (1.0 - RESUME_BUDGET_FRACTION):
             self._blind_since, self._blind_logged = None, False
 
     def _probe_at_limit(self, stages: StageState) -> str:

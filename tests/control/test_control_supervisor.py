@@ -237,3 +237,15 @@ def test_a_tip_lost_at_the_edge_of_the_slice_is_searched_for_widely_at_once():
     half_slice = CFG.probe.slice_thickness / 2
     sup = _searching_after_tracking(1e-4, offset=half_slice - 2e-4)
     assert _sweep_amplitude(sup, 3.0, 4.0) > half_slice
+
+
+@pytest.mark.parametrize("spent,resumes", [(0.6, True), (0.7, True), (0.8, False), (1.1, False)])
+def test_a_search_ends_on_a_tracked_tip_only_with_a_quarter_of_the_budget_left(spent, resumes):
+    # a tip that friction held through an occlusion is found with most of a slip's deficit spent; only
+    # advancing frees it, so the needle goes on while a quarter of the budget is left (not stopping
+    # again at once), and stays put once less is left
+    budget = CFG.supervisor.blind_advance
+    sup = in_mode(Mode.SEARCH, 1.0)
+    seen = estimate(1.1, kinematic_tip(0.02), confirmed_depth=0.02 - spent * budget)
+    sup.step(1.1, stages(needle=0.02), seen)
+    assert (sup.mode is Mode.INSERT) is resumes
