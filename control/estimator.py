@@ -78,7 +78,7 @@ from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_loc
 from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
 from needle.control.scatter import InnovationScatter
-from needle.control.slip import detect_slip, widen_along
+from needle.control.slip import detect_slip
 from needle.control.plausibility import (IMAGE_FIXED_WINDOW, ProgressReference, Rejection, Sighting, TipRegion,
                                          fixed_in_image, out_of_plane)
 
@@ -137,6 +137,16 @@ OFFSET_SMOOTHING = 0.2      # weight of a new observation in the smoothed along-
 # a slip's jump across the calibrated axis per unit along it: the path's tangent is within a few degrees
 # of the axis (calibration, bending), 0.25 ~ 14 deg leaves room for the tracker's own error
 ACROSS_SLIP = 0.25
+
+
+def widen_along(P: np.ndarray, direction: np.ndarray, variance: float) -> None:
+    """Add `variance` along `direction` (W) to the tip p and its offset b together, in place: p - b
+    (what the encoder measures) stays tight and P stays positive semi-definite. A slip moves both; a
+    lost tip's offset is as unknown as the tip."""
+    u = np.zeros(P.shape[0])
+    u[_P] = direction
+    u[_B] = direction
+    P += variance * np.outer(u, u)
 
 
 @dataclass(frozen=True)
@@ -523,7 +533,7 @@ class TipEstimator:
         # the estimate was ahead of the sticking tip by some of the rise: widen by what is left of it
         step = min(along / self._axis_in_image_norm, self.pcfg.slip_allowance)
         P = state.P.copy()
-        widen_along(P, self.needle.direction, step ** 2, _P, _B)
+        widen_along(P, self.needle.direction, step ** 2)
         self._slips[id(obs)] = step
         return replace(state, P=P)
 
@@ -611,9 +621,7 @@ class TipEstimator:
         measures) stays tight, and P stays positive semi-definite."""
         extra = max(0.0, variance - P[k, k])
         if extra > 0.0:
-            for i in (k, k + 6):
-                for j in (k, k + 6):
-                    P[i, j] += extra
+            widen_along(P, np.eye(3)[k], extra)
 
     def _lost_counts(self, state: _FilterState, t: float) -> bool:
         cfg = self.cfg

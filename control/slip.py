@@ -24,8 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-import numpy as np
-
 
 @dataclass(frozen=True)
 class SlipDetection:
@@ -42,11 +40,3 @@ def detect_slip(innovations: tuple, innovation: float, variance: float, threshol
         return SlipDetection((innovation,), rise)     # a new window starts at the slip
     return SlipDetection((innovations + (innovation,))[-(window + 1):], None)
 
-
-def widen_along(P: np.ndarray, direction: np.ndarray, variance: float, p: slice, b: slice) -> None:
-    """Add `variance` along `direction` to the tip (p) and its offset (b) together, in place: a slip
-    moves both, so p - b (what the encoder measures) stays tight and P stays positive semi-definite."""
-    u = np.zeros(P.shape[0])
-    u[p] = direction
-    u[b] = direction
-    P += variance * np.outer(u, u)
