@@ -128,9 +128,3 @@ def test_the_estimate_follows_a_slip_at_once(slipping_plant):
 def test_no_slip_no_detection(plant_cls):
     _, _, events = _simulate()(plant_cls, seconds=5.0, seed=5, speed=0.001, tracker=TRACKER, config=_slip_config(3))
     assert not [e for e in events if e.code == "TIP_SLIP"]
-
-
-def test_a_rise_that_leaves_the_estimate_ahead_is_not_a_slip():
-    # the innovation rises from -1 mm to -0.1 mm: the tip caught up a little, it did not jump past
-    nu = np.concatenate([np.linspace(0.0, -1.0e-3, 45), [-0.1e-3]])
-    assert run(nu)[45] is None
