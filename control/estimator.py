@@ -79,8 +79,8 @@ from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
 from needle.control.scatter import InnovationScatter
 from needle.control.slip import detect_slip
-from needle.control.plausibility import (IMAGE_FIXED_WINDOW, ProgressReference, Rejection, Sighting, TipRegion,
-                                         fixed_in_image, out_of_plane)
+from needle.control.plausibility import (IMAGE_FIXED_WINDOW, MIN_IN_IMAGE, ProgressReference, Rejection, Sighting,
+                                         TipRegion, fixed_in_image, out_of_plane)
 
 SOURCE = "control.estimator"
 _P, _V, _B = slice(0, 3), slice(3, 6), slice(6, 9)
@@ -507,11 +507,10 @@ class TipEstimator:
         """Test the confirmed track's along-axis innovation for a forward stick-slip (control/slip.py); on
         one, widen the tip and its offset along the axis by the innovation, capped at the calibrated slip
         allowance, so this observation is followed at once instead of over half a second."""
-        if not state.confirmed or self.cfg.slip_window == 0 or self._axis_in_image_norm < 0.2:
-            # a new track starts a new test; a needle across the plane shows too little of its axis
-            if state.confirmed or not (state.slip_innovations or state.scatter.last is not None):
-                return state
+        if not state.confirmed:     # a new track starts a new test
             return replace(state, slip_innovations=(), scatter=state.scatter.restart())
+        if self.cfg.slip_window == 0 or self._axis_in_image_norm ** 2 < MIN_IN_IMAGE:
+            return state            # off, or a needle across the plane shows too little of its axis
         rows = [0, 2]
         u = self._axis_in_image
         across = np.array([-u[1], u[0]])

@@ -269,7 +269,7 @@ class Supervisor:
         elif mode is Mode.SEARCH:
             if (estimate is not None and estimate.status is TrackingStatus.TRACKING
                     and tip_sigma_max(estimate) <= cfg.max_tip_sigma
-                    and self.blind_travel(stages, estimate) <= cfg.blind_advance * (1.0 - RESUME_BUDGET_FRACTION)):
+                    and self._budget_left(self.blind_travel(stages, estimate))):
                 fired.append(Trigger.REACQUIRED)
             elif t - self._entered > cfg.search_timeout:
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip after searching {cfg.search_timeout:.1f} s; "
@@ -355,6 +355,10 @@ class Supervisor:
         braking = max(0.0, braking_distance(v, self.config.limits.needle.max_acceleration))
         return s + max(v, 0.0) * self.config.mpc.dt + braking - estimate.confirmed_depth
 
+    def _budget_left(self, travel: float) -> bool:
+        """Whether RESUME_BUDGET_FRACTION of the blind-advance budget is left to spend at this blind travel."""
+        return travel <= self.cfg.blind_advance * (1.0 - RESUME_BUDGET_FRACTION)
+
     def _watch_budget(self, t: float, stages: StageState, estimate: StateEstimate) -> None:
         """The budget spent for search_timeout in all (however often the mode changes meanwhile) is a
         named stop; it counts as restored once a confirmed tip leaves RESUME_BUDGET_FRACTION of it to spend again."""
@@ -376,7 +380,7 @@ class Supervisor:
                 self._blind_logged = True
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip accounts for the needle's depth for "
                                  f"{cfg.search_timeout:.1f} s; the needle does not advance again", stages)
-        elif travel <= cfg.blind_advance * (1.0 - RESUME_BUDGET_FRACTION):
+        elif self._budget_left(travel):
             self._blind_since, self._blind_logged = None, False
 
     def _probe_at_limit(self, stages: StageState) -> str:
