@@ -14,7 +14,9 @@
   (plausibility.ProgressReference), so the needle stops within the blind-advance budget instead of
   driving on towards its depth limit. That check discounts the tissue motion the image shows (at the
   prior coupling, control/tissue_motion.py), or breathing would read as the tip falling behind; the
-  tip it reports does not follow the tissue.
+  tip it reports is the raw observation, and its tip at rest (what the stop compares with the target
+  at rest) discounts the same prior coupling. Both fit the tip's heading from their own tips
+  (control/heading.py); open loop has the calibrated axis and no tissue motion.
 Both offer what ControlLoop uses of TipEstimator: add_encoder, add_observation, estimate, status.
 """
 from __future__ import annotations
@@ -30,6 +32,7 @@ from needle.control.estimator import ObservationResult, Outcome
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
 from needle.control.plausibility import ProgressReference, TipRegion
 from needle.control.tissue_motion import TissueMotion
+from needle.control.heading import HeadingFit
 from needle.types import AXES, StateEstimate, TrackingStatus
 from needle.errors import DataError
 from needle.events import Event
@@ -93,6 +96,7 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._reference = ProgressReference()
         self._lag = AxialLag(self.config.needle.axial_lag_time)
         self._tissue = TissueMotion(self.config.tissue)
+        self._heading = HeadingFit(self.config.heading)
 
     def add_tissue_motion(self, t: float, displacement) -> None:
         self._tissue.add(t, displacement)
@@ -110,7 +114,9 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._tip, self._t_seen, self._misses = tip, obs.t_acquired, 0
         depth, rate = self.encoders.at("needle", obs.t_acquired)
         lag = self._lag.update(obs.t_acquired, rate)
-        offset = self._region.along_path_offset(tip - self._tissue.tip_shift(obs.t_acquired), depth, lag)
+        at_rest = tip - self._tissue.tip_shift(obs.t_acquired)
+        self._heading.add(depth, at_rest)
+        offset = self._region.along_path_offset(at_rest, depth, lag)
         drift = self._region.offset_drift(depth)
         behind = self._reference.behind(offset, depth, drift)
         self._reference = self._reference.follow(offset, depth, drift)
@@ -125,8 +131,10 @@ class TrackerOnlyEstimator(_EncoderBased):
         pixel = self.cfg.pixel_sigma * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)
         slice_sigma = self.imaging.slice_thickness / math.sqrt(12.0)
         covariance = np.diag([pixel ** 2, slice_sigma ** 2, pixel ** 2])
+        axis = self.needle.direction / np.linalg.norm(self.needle.direction)
         return StateEstimate(t, self._tip.copy(), self._velocity.copy(), covariance, self.status(t),
-                             confirmed_depth=self._depth_seen)
+                             confirmed_depth=self._depth_seen, heading=self._heading.heading(axis),
+                             tip_at_rest=self._tip - self._tissue.tip_shift(self._t_seen))
 
     def status(self, t: float) -> TrackingStatus:
         if self._tip is None or self._misses >= self.cfg.lost_after_misses:

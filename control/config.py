@@ -13,6 +13,7 @@ from pydantic import Field, field_validator, model_validator
 
 from needle.config import StrictModel
 from needle.control.elevation import ElevationConfig
+from needle.control.heading import HeadingConfig
 from needle.control.tissue_motion import TissueMotionConfig
 
 Vector3 = tuple[float, float, float]
@@ -270,6 +271,7 @@ class ControlConfig(StrictModel):
     safety: SafetyConfig = SafetyConfig()
     elevation: ElevationConfig = ElevationConfig()
     tissue: TissueMotionConfig = TissueMotionConfig()
+    heading: HeadingConfig = HeadingConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> "ControlConfig":

@@ -110,6 +110,9 @@ class ControlLoop:
         self.supervisor.target = target
         if t_acquired is not None:
             self.estimator.add_tissue_motion(float(t_acquired), target - np.asarray(self.config.supervisor.target))
+            self.supervisor.target_at_rest = np.asarray(self.config.supervisor.target, float)
+        else:       # moved, not by the tissue
+            self.supervisor.target_at_rest = target
 
     def request(self, trigger: Trigger) -> None:
         self.supervisor.request(trigger)
@@ -177,8 +180,8 @@ class ControlLoop:
             self.trajectory.stop()
         needle = self.supervisor.needle
         return PlanStep(t, self.mode, estimate, intent, result,
-                        needle.along_path_distance(estimate.tip_position, self.supervisor.target),
-                        needle.lateral_miss(estimate.tip_position, self.supervisor.target),
+                        needle.along_path_distance(estimate.tip_position, self.supervisor.target, estimate.heading),
+                        needle.lateral_miss(estimate.tip_position, self.supervisor.target, estimate.heading),
                         tuple(faults) + tuple(verdict.faults), problem)
 
     def cycle(self, t: float) -> tuple[StageCommand, ...]:

@@ -73,6 +73,7 @@ from needle.types import StateEstimate, TipObservation, TrackingStatus
 
 from needle.control.config import ControlConfig
 from needle.control.tissue_motion import TissueMotion
+from needle.control.heading import HeadingFit
 from needle.control.elevation import (DriftFix, EchoSample, drift_rate, echo_locates_tip,
                                       fit_elevation, follow_curvature, keep_recent, prior_curvature)
 from needle.control.encoder_history import EncoderHistory, EncoderSample
@@ -190,6 +191,8 @@ class TipEstimator:
         self._transitions: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._rejections: dict[int, Rejection] = {}   # why _apply rejected an observation (for its event)
         self.tissue = TissueMotion(config.tissue)
+        self.heading = HeadingFit(config.heading)     # where the tip heads as the needle advances
+        self._axis = self.needle.direction / np.linalg.norm(self.needle.direction)
         self._residuals: dict[int, tuple] = {}         # (t, depth, residual) of a fused observation, for the coupling
         self._was_confirmed = False
         # forward stick-slip test (control/slip.py): along the axis as the image shows it
@@ -255,6 +258,10 @@ class TipEstimator:
         residual = self._residuals.pop(id(obs), None)
         if outcome is Outcome.ACCEPTED and residual is not None:
             self.tissue.add_residual(*residual)
+        newest = self._log[-1].after
+        if outcome is Outcome.ACCEPTED and newest.confirmed:
+            # the tip with the tissue at rest, against the needle's depth then
+            self.heading.add(self.encoders.at("needle", newest.t)[0], newest.x[_P])
         if outcome is Outcome.IMPLAUSIBLE and rejection is not None:
             self._emit(Event(now, SOURCE, "OBSERVATION_IMPLAUSIBLE",
                              f"tip observation at {obs.t_acquired:.3f} s (confidence {obs.confidence:.2f}) rejected: "
@@ -290,7 +297,8 @@ class TipEstimator:
         return StateEstimate(t=t, tip_position=state.x[_P] + shift, tip_velocity=state.x[_V] + carried,
                              covariance=state.P[_P, _P].copy(), status=status,
                              kinematic_offset=state.x[_B].copy(),
-                             confirmed_depth=state.confirmed_depth, elevation_drift=state.drift)
+                             confirmed_depth=state.confirmed_depth, elevation_drift=state.drift,
+                             heading=self.heading.heading(self._axis), tip_at_rest=state.x[_P].copy())
 
     def status(self, t: float) -> TrackingStatus:
         return self._status(self._latest_state(t), t)

@@ -32,14 +32,17 @@ class NeedleModel:
     def kinematic_velocity(self, depth_rate: float) -> np.ndarray:
         return depth_rate * self.direction
 
-    def along_path_distance(self, tip: np.ndarray, target: np.ndarray) -> float:
-        """How much further the needle must insert so the tip reaches the target's depth along the path."""
-        return float(self.direction @ (np.asarray(target) - np.asarray(tip)))
+    def along_path_distance(self, tip: np.ndarray, target: np.ndarray, heading: np.ndarray | None = None) -> float:
+        """How much further the needle must insert so the tip reaches the target's depth along its
+        path: along the tip's heading where one is estimated (control/heading.py), else the axis."""
+        way = self.direction if heading is None else np.asarray(heading)
+        return float(way @ (np.asarray(target) - np.asarray(tip)))
 
-    def lateral_miss(self, tip: np.ndarray, target: np.ndarray) -> float:
+    def lateral_miss(self, tip: np.ndarray, target: np.ndarray, heading: np.ndarray | None = None) -> float:
         """Distance from the target to the line the tip moves along (what insertion cannot correct)."""
+        way = self.direction if heading is None else np.asarray(heading)
         delta = np.asarray(target) - np.asarray(tip)
-        return float(np.linalg.norm(delta - (self.direction @ delta) * self.direction))
+        return float(np.linalg.norm(delta - (way @ delta) * way))
 
 
 @dataclass(frozen=True)

@@ -167,6 +167,9 @@ class Supervisor:
         self._loss_in_slice = False    # the tip was lost well inside the slice: the elevation is not why
         self._search_start = config.probe.slice_thickness / 2.0   # elevation sweep amplitude at its start, m
         self.target = np.asarray(self.cfg.target, float)
+        # the target with the tissue at rest (where it was marked, while the tissue motion the image
+        # shows moves `target`); the stop compares it with the tip at rest (`remaining`)
+        self.target_at_rest = self.target.copy()
         self.mode = Mode.IDLE
         self.on_event = on_event
         self.events: list[Event] = []
@@ -289,8 +292,12 @@ class Supervisor:
     # --------------------------------------------------------------- checks
     def remaining(self, estimate: StateEstimate) -> float:
         """Along-path distance from where the tip will settle to the target (negative: past it):
-        with a first-order axial lag the tip still has the lag built up so far to catch up."""
-        return self.needle.along_path_distance(estimate.tip_position, self.target) - self.lag
+        with a first-order axial lag the tip still has the lag built up so far to catch up. Both with
+        the tissue at rest: the embedded tip follows only part of the tissue's motion, and a stage
+        that chased the rest would ratchet forward with each breath (the hold only ever corrects
+        forward), so the needle stops where the tip is on the target over the breathing cycle."""
+        tip = estimate.tip_position if estimate.tip_at_rest is None else estimate.tip_at_rest
+        return self.needle.along_path_distance(tip, self.target_at_rest, estimate.heading) - self.lag
 
     def on_target(self, estimate: StateEstimate) -> bool:
         """Within target_tolerance short of the target; with the `back` overshoot rule not past it
@@ -400,7 +407,8 @@ class Supervisor:
         cfg = self.cfg
         remaining = self.remaining(estimate)
         ahead = float(np.clip(remaining, 0.0, cfg.blind_advance))
-        problem = self.workspace.follow_problem(estimate.tip_position + self.needle.direction * ahead)
+        way = self.needle.direction if estimate.heading is None else estimate.heading
+        problem = self.workspace.follow_problem(estimate.tip_position + way * ahead)
         if problem is not None:
             self._named_stop(t, "TIP_UNREACHABLE", f"the probe can no longer follow the tip: {problem}", stages)
             return True

@@ -161,6 +161,12 @@ class StateEstimate:
     confirmed_depth: Optional[float] = None
     # the tip's elevation drift per metre of insertion (bending with a rolled bevel), m/m; 0: none seen
     elevation_drift: float = 0.0
+    # unit direction the tip heads in as the needle advances (control/heading.py); None: the
+    # calibrated insertion axis
+    heading: Optional[np.ndarray] = None
+    # the tip with the tissue at rest (tip_position less the tissue motion the tip was carried by);
+    # None: tip_position (an estimator that does not follow tissue motion)
+    tip_at_rest: Optional[np.ndarray] = None
 
     @property
     def sigma(self) -> np.ndarray:

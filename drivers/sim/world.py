@@ -208,6 +208,7 @@ class GroundTruth:
     in_view: bool                                 # tip projects inside the image
     encoder_depth: float                          # needle axis position s, m
     tip_arc_length: float                         # cut length inside tissue, m
+    tip_heading: tuple[float, float, float]       # unit tangent of the cut path at the tip (where it moves next)
 
 
 class World:
@@ -323,10 +324,14 @@ class World:
         arc = self.tip_arc_length
         return self._dragged(self.path_point(arc), np.asarray(arc))
 
-    def tip_direction(self) -> np.ndarray:
-        k, arc = self.config.curvature, self.tip_arc_length
+    def path_tangent(self, arc: float) -> np.ndarray:
+        """Unit tangent of the cut path at arc length `arc`: the way a tip there heads as it goes on."""
+        k = self.config.curvature
         tangent = self.direction * math.cos(k * arc) + self.bend_normal * math.sin(k * arc)
         return tangent / np.linalg.norm(tangent)
+
+    def tip_direction(self) -> np.ndarray:
+        return self.path_tangent(self.tip_arc_length)
 
     def kinematic_tip(self) -> np.ndarray:
         """What the encoder kinematics predict: entry + s * direction (no bending, no lag)."""
@@ -414,4 +419,5 @@ class World:
         return GroundTruth(t=self.t, tip_world=tuple(float(x) for x in tip), tip_px=(u, v),
                            box=box_around(u, v, w, h), elevation_offset=float(in_probe[1]),
                            visibility=visibility, absent=visibility < c.absent_below, in_view=in_view,
-                           encoder_depth=self.encoder_depth, tip_arc_length=self.tip_arc_length)
+                           encoder_depth=self.encoder_depth, tip_arc_length=self.tip_arc_length,
+                           tip_heading=tuple(float(x) for x in self.tip_direction()))

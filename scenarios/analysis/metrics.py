@@ -38,12 +38,18 @@ def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def targeting(tip: np.ndarray, target: np.ndarray, direction: np.ndarray) -> dict:
+def targeting(tip: np.ndarray, target: np.ndarray, heading: np.ndarray, axis: np.ndarray) -> dict:
+    """The tip against the target. Along the path: along the tip's true heading (the tangent of the
+    cut path there, where the tip moves as the needle advances), so 0 is the closest approach a
+    bent needle can make to a target beside its path; lateral is what insertion cannot correct.
+    Along the axis: along the stage's insertion axis, which a bent needle's tip no longer follows
+    (at 3 /m and 50 mm the two differ by 8.6 deg, which moves zero by ~0.55 mm for a 3.7 mm miss)."""
     offset = tip - target
-    along = float(offset @ direction)                # + : beyond the target (overshoot)
+    along = float(offset @ heading)                  # + : beyond the target (overshoot)
     total = float(np.linalg.norm(offset))
     return {"along_path_mm": MM * along, "along_path_abs_mm": MM * abs(along), "total_mm": MM * total,
-            "lateral_mm": MM * float(np.sqrt(max(total ** 2 - along ** 2, 0.0)))}
+            "lateral_mm": MM * float(np.sqrt(max(total ** 2 - along ** 2, 0.0))),
+            "along_axis_mm": MM * float(offset @ axis)}
 
 
 NOT_APPLICABLE = "n/a"     # re-acquisition of an estimator that never tracks (open loop)
@@ -110,7 +116,7 @@ def elevation_after_reacquisition(t, truth, estimate, losses, settle: float = EL
     return errors
 
 
-def hold_targeting(t, truth, modes, target_at, direction) -> dict:
+def hold_targeting(t, truth, modes, target_at, heading, axis) -> dict:
     """Targeting error over the final hold (from the last entry into TARGET_REACHED to the end),
     against the target where the tissue has it at each frame: mean and max."""
     reached = [i for i, m in enumerate(modes) if m == "TARGET_REACHED" and (i == 0 or modes[i - 1] != "TARGET_REACHED")]
@@ -118,22 +124,23 @@ def hold_targeting(t, truth, modes, target_at, direction) -> dict:
         return {"frames": 0}
     index = np.arange(reached[-1], len(t))
     index = index[np.array([modes[i] == "TARGET_REACHED" for i in index])]
-    rows = [targeting(truth[i], target_at(t[i]), direction) for i in index]
+    rows = [targeting(truth[i], target_at(t[i]), heading[i], axis) for i in index]
     along = np.array([r["along_path_mm"] for r in rows])
+    along_axis = np.array([r["along_axis_mm"] for r in rows])
     total = np.array([r["total_mm"] for r in rows])
     return {"frames": int(len(index)), "t_start": float(t[index[0]]), "duration_s": float(t[index[-1]] - t[index[0]]),
             "along_path_mean_mm": float(along.mean()), "along_path_abs_mean_mm": float(np.abs(along).mean()),
             "along_path_abs_max_mm": float(np.abs(along).max()), "total_mean_mm": float(total.mean()),
-            "total_max_mm": float(total.max())}
+            "total_max_mm": float(total.max()), "along_axis_mean_mm": float(along_axis.mean())}
 
 
-def overshoot(t, truth, modes, target_at, direction) -> float | None:
+def overshoot(t, truth, modes, target_at, heading, axis) -> float | None:
     """Largest distance the true tip went past the (moving) target along the path once the insertion
     ran, mm (0: never past it)."""
     frames = [i for i, m in enumerate(modes) if m in INSERTION_MODES and m != "RETRACT"]
     if not frames:
         return None
-    along = [targeting(truth[i], target_at(t[i]), direction)["along_path_mm"] for i in frames]
+    along = [targeting(truth[i], target_at(t[i]), heading[i], axis)["along_path_mm"] for i in frames]
     return max(0.0, float(max(along)))
 
 
@@ -147,8 +154,7 @@ def calibration_report(calibration, control, world) -> dict | None:
     predicted = np.asarray(control.needle.entry_point) + depth * direction
     # a bent needle's tip heads along its path's tangent, not along the stage axis: what a calibration
     # insertion at this depth can measure (and what the controller's kinematics need there)
-    k = world.config.curvature
-    tangent = world.direction * np.cos(k * depth) + world.bend_normal * np.sin(k * depth)
+    tangent = world.path_tangent(depth)
     to_tangent = float(np.degrees(np.arccos(np.clip(direction @ tangent / np.linalg.norm(tangent), -1, 1))))
     return calibration.as_dict() | {
         "direction_error_deg": angle,
@@ -213,9 +219,11 @@ def run_metrics(recorder, end_reason: str) -> dict:
     absent = np.asarray(s["absent"], dtype=bool)
     active = np.array([m in INSERTION_MODES for m in modes])
     target = np.asarray(control.supervisor.target)
-    # the needle's true insertion axis (the controller has only its calibration of it)
-    direction = np.asarray(world.direction, dtype=float)
-    direction = direction / np.linalg.norm(direction)
+    # the needle's true insertion axis and the true tip's heading (the controller has only its
+    # calibration of the axis)
+    axis = np.asarray(world.direction, dtype=float)
+    axis = axis / np.linalg.norm(axis)
+    heading = np.asarray(s["heading"], dtype=float)
 
     def target_at(time_point):      # the target is a point of the tissue: it moves with it
         return world.tissue_point(target, time_point) - world.tissue_offset(0.0)
@@ -253,13 +261,13 @@ def run_metrics(recorder, end_reason: str) -> dict:
         "end_reason": end_reason,
         "target_reached": reached,
         "outcome": outcome_line(end_reason, faults, modes[-1], scenario.clock.duration,
-                                targeting(truth[-1], target_at(t[-1]), direction)["along_path_mm"]),
+                                targeting(truth[-1], target_at(t[-1]), heading[-1], axis)["along_path_mm"]),
         "duration_s": float(t[-1]),
         "frames": int(len(t)),
         "final_mode": modes[-1],
-        "targeting": targeting(truth[-1], target_at(t[-1]), direction),
-        "targeting_hold": hold_targeting(t, truth, modes, target_at, direction),
-        "overshoot_mm": overshoot(t, truth, modes, target_at, direction),
+        "targeting": targeting(truth[-1], target_at(t[-1]), heading[-1], axis),
+        "targeting_hold": hold_targeting(t, truth, modes, target_at, heading, axis),
+        "overshoot_mm": overshoot(t, truth, modes, target_at, heading, axis),
         "target_mm": [MM * float(v) for v in target],
         "target_final_mm": [MM * float(v) for v in target_at(t[-1])],
         "tip_in_beam_fraction": float(np.mean(elevation[active] <= edge)) if active.any() else None,

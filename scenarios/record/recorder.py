@@ -132,7 +132,7 @@ class RunRecorder:
         est_px = world.geometry.probe_to_pixel(pose.world_to_probe(est)) if estimate is not None else (np.nan, np.nan)
         self._append(self.series, t=t, mode=step.mode.value,
                      status=estimate.status.value if estimate is not None else "none",
-                     truth=list(truth.tip_world), estimate=[float(v) for v in est], sigma=[float(v) for v in sigma],
+                     truth=list(truth.tip_world), heading=list(truth.tip_heading), estimate=[float(v) for v in est], sigma=[float(v) for v in sigma],
                      elevation=truth.elevation_offset, visibility=truth.visibility, absent=truth.absent,
                      in_view=truth.in_view, tip_px=list(truth.tip_px), est_px=[float(v) for v in est_px],
                      box=list(observation.box) if observation is not None else [np.nan] * 4,

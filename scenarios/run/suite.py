@@ -5,6 +5,7 @@ A suite file (scenarios/suites/NAME.toml, or any path) is TOML:
     name = "comparison"
     base = "default"                 # the embedded default scenario, or a scenario file (relative path)
     estimators = ["fused", "open_loop", "tracker_only"]   # each scenario once per estimator
+    seeds = [0, 3, 4]                # optional: each scenario once per seed as well (the runs' own seed otherwise)
     [overrides]                      # merged into the base scenario for every run
     tracker = { kind = "simulated" }
     [grid]                           # the cartesian product of dotted keys
@@ -34,6 +35,7 @@ from needle.scenarios.record.run_folder import folder_name, new_run_folder
 from needle.scenarios.schema import DEFAULT_SCENARIO, SCENARIO_DIR, Scenario
 
 SUITE_DIR = SCENARIO_DIR / "suites"
+SEED_MARK = "__seed"          # a run repeated per seed is named <run>__seed<N>__<estimator>
 
 
 class SuiteRun(StrictModel):
@@ -46,6 +48,7 @@ class SuiteFile(StrictModel):
     description: str = ""
     base: str = "default"
     estimators: tuple[str, ...] = ("fused",)
+    seeds: tuple[int, ...] = Field((), description="run every scenario once per seed (each run's own seed if empty)")
     overrides: dict[str, Any] = Field(default_factory=dict)
     grid: dict[str, list] = Field(default_factory=dict)
     runs: tuple[SuiteRun, ...] = ()
@@ -98,6 +101,8 @@ def expand(path: Path) -> tuple[SuiteFile, list[tuple[str, Scenario]]]:
         variants.append((run.name, deep_merge(base, extra)))
     if not variants:
         variants.append((suite.name, base))
+    if suite.seeds:
+        variants = [(f"{name}{SEED_MARK}{seed}", _set(data, "seed", seed)) for name, data in variants for seed in suite.seeds]
     scenarios = []
     for name, data in variants:
         for estimator in suite.estimators:
@@ -118,13 +123,18 @@ def _refuse_shared_folders(path: Path, names: list[str]) -> None:
         seen[folder] = name
 
 
-ROW_KEYS = ("scenario", "estimator", "end_reason", "along_path_mm", "hold_along_mm", "hold_along_max_mm",
+ROW_KEYS = ("scenario", "estimator", "seed", "end_reason", "along_path_mm", "hold_along_mm", "hold_along_max_mm",
             "overshoot_mm", "in_beam_pct", "in_beam_outside_search_pct", "search_pct", "estimate_rms_mm",
             "reacquire_s", "elevation_1s_mm", "drift_losses", "limit_violations", "wall_s")
 # Per-estimator summary over the suite's scenarios: (column, how the runs are combined).
 SUMMARY = (("hold_along_mm", "median abs"), ("hold_along_max_mm", "max"), ("overshoot_mm", "max"),
            ("in_beam_pct", "mean"), ("in_beam_outside_search_pct", "mean"), ("search_pct", "mean"),
            ("estimate_rms_mm", "mean"), ("reacquire_s", "max"), ("elevation_1s_mm", "max"), ("drift_losses", "sum"))
+
+
+# Per scenario over its seeds (a suite with `seeds`): the comparison one seed cannot make.
+PER_SCENARIO = (("hold_along_mm", "median abs"), ("hold_along_max_mm", "max"), ("in_beam_pct", "mean"),
+                ("estimate_rms_mm", "mean"), ("elevation_1s_mm", "max"), ("drift_losses", "sum"))
 
 
 def summarise(name: str, scenario: Scenario, metrics: dict, wall: float) -> dict:
@@ -147,7 +157,10 @@ def summarise(name: str, scenario: Scenario, metrics: dict, wall: float) -> dict
         value = metrics.get(key)
         return None if value is None else 100 * value
 
-    return {"scenario": name.rsplit("__", 1)[0], "estimator": scenario.compare.estimator,
+    variant = name.rsplit("__", 1)[0]
+    repeat = f"{SEED_MARK}{scenario.seed}"
+    variant = variant[:-len(repeat)] if variant.endswith(repeat) else variant
+    return {"scenario": variant, "estimator": scenario.compare.estimator, "seed": scenario.seed,
             "end_reason": metrics.get("end_reason"), "along_path_mm": targeting.get("along_path_mm"),
             "total_mm": targeting.get("total_mm"), "hold_along_mm": hold.get("along_path_mean_mm"),
             "hold_along_max_mm": hold.get("along_path_abs_max_mm"), "overshoot_mm": metrics.get("overshoot_mm"),
@@ -186,19 +199,29 @@ def _combine(values, how: str):
     return float(sum(values) / len(values))
 
 
+def _summary_row(scenario, estimator: str, mine: list[dict], columns) -> dict:
+    head = {} if scenario is None else {"scenario": scenario}
+    return head | {"estimator": estimator, "runs": len(mine),
+                   "reached": sum(r["end_reason"] in ("target reached", "retracted") for r in mine),
+                   **{f"{key} ({how})": _combine([r.get(key) for r in mine], how) for key, how in columns}}
+
+
 def table(rows: list[dict]) -> str:
-    """A table per scenario (one row per estimator), then the per-estimator summary over them."""
+    """A table per scenario (one row per estimator and seed), with several seeds a table of each
+    scenario's estimators over its seeds, then the per-estimator summary over every run."""
     lines: list[str] = []
     scenarios = list(dict.fromkeys(row["scenario"] for row in rows))
     for name in scenarios:
         lines += [f"### {name}", ""] + _markdown(ROW_KEYS[1:], [r for r in rows if r["scenario"] == name]) + [""]
     estimators = list(dict.fromkeys(row["estimator"] for row in rows))
+    if len({row.get("seed") for row in rows}) > 1:
+        lines += ["### per scenario over its seeds", ""] + _markdown(
+            ["scenario", "estimator", "runs", "reached"] + [f"{k} ({h})" for k, h in PER_SCENARIO],
+            [_summary_row(name, estimator, [r for r in rows if r["scenario"] == name and r["estimator"] == estimator],
+                          PER_SCENARIO) for name in scenarios for estimator in estimators]) + [""]
     summary = []
     for estimator in estimators:
-        mine = [r for r in rows if r["estimator"] == estimator]
-        summary.append({"estimator": estimator, "runs": len(mine),
-                        "reached": sum(r["end_reason"] in ("target reached", "retracted") for r in mine),
-                        **{f"{key} ({how})": _combine([r.get(key) for r in mine], how) for key, how in SUMMARY}})
+        summary.append(_summary_row(None, estimator, [r for r in rows if r["estimator"] == estimator], SUMMARY))
     lines += ["### over the suite", ""] + _markdown(["estimator", "runs", "reached"] + [f"{k} ({h})" for k, h in SUMMARY],
                                                    summary)
     by_estimator: dict[str, list[float]] = {}

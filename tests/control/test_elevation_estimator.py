@@ -168,3 +168,4 @@ def test_the_echo_elevation_and_dither_for_a_needle_crossing_the_plane_follow_ma
         assert bool(np.any(offsets != 0.0)) is used
         assert TipEstimator(config)._echo_elevation is used
     assert TipEstimator(base)._echo_elevation
+

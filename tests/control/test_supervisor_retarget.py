@@ -70,3 +70,30 @@ def test_no_retarget_on_a_lost_or_vague_tip():
     sup.step(1.0, at_rest(), replace(short, status=TrackingStatus.LOST))
     sup.step(1.1, at_rest(), replace(short, covariance=np.eye(3) * (2.0 * cfg.supervisor.max_tip_sigma) ** 2))
     assert sup.mode is Mode.TARGET_REACHED
+
+
+def test_breathing_that_the_tip_follows_only_in_part_does_not_ratchet_the_hold_forward():
+    """The tissue carries the target 1 mm along the path and back, the embedded tip 60 % of that:
+    compared with the tissue at rest the tip stays on the target, so the hold neither retargets
+    (which, forward only, would leave the tip past the target at the other phase) nor moves."""
+    from dataclasses import replace
+
+    from needle.control.controller import ControlLoop
+
+    cfg = config("forward")
+    loop = ControlLoop(cfg)
+    sup = loop.supervisor
+    sup.mode, sup._entered = Mode.TARGET_REACHED, 0.0
+    d = np.asarray(cfg.needle.direction)
+    rest = tip_at(cfg, 0.0)
+    for k in range(40):
+        t = 1.0 + 0.1 * k
+        breath = -1e-3 * np.sin(2 * np.pi * t / 4.0) * d      # away from the needle and back
+        loop.set_target(np.asarray(cfg.supervisor.target) + breath, t)
+        moving = replace(rest, t=t, tip_position=rest.tip_position + 0.6 * breath, tip_at_rest=rest.tip_position)
+        assert abs(sup.remaining(moving) + sup.lag) < 1e-9
+        sup.step(t, at_rest(), moving)
+        assert sup.mode is Mode.TARGET_REACHED
+    loop.set_target(np.asarray(cfg.supervisor.target) + 1e-3 * d)            # an operator's move: not the tissue
+    sup.step(5.1, at_rest(), replace(rest, t=5.1))
+    assert sup.mode is Mode.INSERT

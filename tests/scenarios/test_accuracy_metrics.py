@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from needle.drivers.sim.world import World, WorldConfig, visibility_edge, visibility_weight
-from needle.scenarios.analysis.metrics import elevation_after_reacquisition, hold_targeting, overshoot, tracking_losses
+from needle.scenarios.analysis.metrics import (elevation_after_reacquisition, hold_targeting, overshoot, targeting,
+                                              tracking_losses)
 from needle.scenarios.run.suite import table
 
 
@@ -54,14 +55,34 @@ def test_hold_targeting_follows_the_moving_target_and_overshoot_is_measured():
 
     # the tip slipped 0.6 mm past the target at t = 1.5 s, then sits on the target's rest point
     tips = np.array([target0 + [(-1e-3 + 5e-5 * i) if i < 15 else (6e-4 if i < 20 else 0.0), 0, 0] for i in range(50)])
-    hold = hold_targeting(t, tips, modes, target_at, direction)
+    heading = np.tile(direction, (len(t), 1))       # a straight needle: its heading is its axis
+    hold = hold_targeting(t, tips, modes, target_at, heading, direction)
     along = [1e3 * (tips[i] - target_at(t[i])) @ direction for i in range(20, 50)]
     assert hold["frames"] == 30
     assert hold["along_path_mean_mm"] == pytest.approx(np.mean(along))
     assert hold["along_path_abs_max_mm"] == pytest.approx(np.max(np.abs(along)))
     assert hold["along_path_abs_max_mm"] > 0.5          # the target moved away from the tip
-    assert overshoot(t, tips, modes, target_at, direction) == pytest.approx(
+    assert hold["along_axis_mean_mm"] == pytest.approx(hold["along_path_mean_mm"])
+    assert overshoot(t, tips, modes, target_at, heading, direction) == pytest.approx(
         max(1e3 * (tips[i] - target_at(t[i])) @ direction for i in range(50)))
+
+
+def test_a_bent_needle_is_on_target_along_its_path_where_it_passes_closest_to_the_target():
+    """Along the path is along the tip's heading: 0 where the tip is nearest a target beside its
+    path (the best insertion can do); along the stage's axis that point is ~0.5 mm short."""
+    world = World(WorldConfig(curvature=3.0, bevel_roll_deg=60.0))
+    axis = world.direction / np.linalg.norm(world.direction)
+    target = world.entry + 0.05 * axis                    # on the straight axis, 50 mm in
+    arcs = np.linspace(0.03, 0.07, 40001)
+    distance = np.linalg.norm(world.path_point(arcs) - target, axis=1)
+    closest = float(arcs[np.argmin(distance)])
+    at_closest = targeting(world.path_point(closest), target, world.path_tangent(closest), axis)
+    assert abs(at_closest["along_path_mm"]) < 0.01
+    assert at_closest["lateral_mm"] == pytest.approx(at_closest["total_mm"], abs=1e-3)
+    assert at_closest["along_axis_mm"] < -0.4             # the axis puts zero beyond the closest approach
+    further = closest + 1e-3
+    beyond = targeting(world.path_point(further), target, world.path_tangent(further), axis)
+    assert beyond["along_path_mm"] == pytest.approx(1.0, abs=0.03) and beyond["total_mm"] > at_closest["total_mm"]
 
 
 def test_suite_table_has_one_table_per_scenario_and_a_summary():
@@ -109,3 +130,27 @@ def test_elevation_error_is_judged_one_second_after_the_reacquisition():
     assert elevation_after_reacquisition(t, truth, estimate, never) == [None]
     blind = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),), tracks=False)
     assert elevation_after_reacquisition(t, truth, estimate, blind) == ["n/a"]
+
+
+def test_a_suite_with_seeds_runs_each_scenario_once_per_seed_and_compares_them_over_seeds(tmp_path):
+    from needle.scenarios.run.suite import expand, summarise
+
+    path = tmp_path / "seeded.toml"
+    path.write_text('name = "seeded"\nestimators = ["fused", "tracker_only"]\nseeds = [0, 3]\n'
+                    '[[runs]]\nname = "steep"\nseed = 7\nworld = { insertion_angle_deg = 60.0 }\n')
+    _, scenarios = expand(path)
+    assert [n for n, _ in scenarios] == ["steep__seed0__fused", "steep__seed0__tracker_only",
+                                         "steep__seed3__fused", "steep__seed3__tracker_only"]
+    assert [s.seed for _, s in scenarios] == [0, 0, 3, 3]           # the suite's seeds replace the run's own
+    rows = []
+    for (name, scenario), hold in zip(scenarios, (0.1, 0.9, -0.3, 0.2)):
+        metrics = {"end_reason": "target reached", "targeting_hold": {"along_path_mean_mm": hold},
+                   "estimate_error_mm": {"rms": abs(hold)}, "tip_in_beam_fraction": 0.99}
+        rows.append(summarise(name, scenario, metrics, 1.0))
+    assert {r["scenario"] for r in rows} == {"steep"} and [r["seed"] for r in rows] == [0, 0, 3, 3]
+    text = table(rows)
+    over_seeds = [line for line in text.splitlines() if line.startswith("| steep | fused | 2 |")]
+    assert over_seeds and over_seeds[0].split(" | ")[4] == "0.20"     # median |hold| of 0.1 and -0.3
+    assert any(line.startswith("| steep | tracker_only | 2 | 2 | 0.55") for line in text.splitlines())
+    single = table(rows[:2])
+    assert "over its seeds" not in single

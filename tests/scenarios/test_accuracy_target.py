@@ -55,3 +55,25 @@ def test_tracked_target_stays_put_while_the_needle_arrives_and_its_shadow_falls_
         t += 1.0 / 30.0
         depth = min(scenario.insertion.target_depth, depth + 1e-3 / 30.0)
     assert max(errors) < 0.1e-3 and np.mean(errors[-30:]) < 0.05e-3     # a patch below alone: 0.13 and 0.07 mm
+
+
+def test_tracked_target_keeps_up_while_the_probe_follows_the_tip_out_of_the_first_images_slice():
+    """The probe follows the tip 0.6 mm in elevation (with a dither) and 10 mm laterally while the
+    tissue breathes: the first image's speckle decorrelates (templates kept from it drifted 4 mm off
+    here), so patches renew their templates and the target stays on the tissue."""
+    import math
+
+    world = World(WorldConfig(tissue_motion_amplitude=(0.0, 0.0, 2e-3), tissue_motion_period=4.0), seed=5)
+    scanner = SimulatedScanner(world)
+    imaging = ImagingModel(world.geometry, np.zeros(3), 3e-3)
+    target = world.entry + 0.05 * world.direction
+    tracked = TissueTarget(imaging, target, world.direction)
+    tracked.init(scanner.read(), world.probe_pose())
+    frames, errors = 450, []
+    for k in range(frames):
+        world.axes["probe_y"].reset(-0.6e-3 * k / frames + 0.1e-3 * math.sin(2 * math.pi * k / 30))
+        world.axes["probe_x"].reset(-10e-3 * k / frames)
+        world.step(1.0 / 30.0)
+        errors.append(np.linalg.norm(tracked.update(scanner.read(), world.probe_pose()) - world.tissue_point(target)))
+    assert sum(p.refreshes for p in tracked.patches) > 0
+    assert max(errors) < 0.3e-3 and np.mean(errors) < 0.2e-3
