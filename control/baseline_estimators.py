@@ -88,6 +88,7 @@ class TrackerOnlyEstimator(_EncoderBased):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._tip: np.ndarray | None = None
+        self._tip_at_rest: np.ndarray | None = None   # the tip with the image's tissue motion taken out
         self._velocity = np.zeros(3)
         self._t_seen = -math.inf
         self._misses = 0
@@ -114,9 +115,9 @@ class TrackerOnlyEstimator(_EncoderBased):
         self._tip, self._t_seen, self._misses = tip, obs.t_acquired, 0
         depth, rate = self.encoders.at("needle", obs.t_acquired)
         lag = self._lag.update(obs.t_acquired, rate)
-        at_rest = tip - self._tissue.tip_shift(obs.t_acquired)
-        self._heading.add(depth, at_rest)
-        offset = self._region.along_path_offset(at_rest, depth, lag)
+        self._tip_at_rest = tip - self._tissue.tip_shift(obs.t_acquired)
+        self._heading.add(depth, self._tip_at_rest)
+        offset = self._region.along_path_offset(self._tip_at_rest, depth, lag)
         drift = self._region.offset_drift(depth)
         behind = self._reference.behind(offset, depth, drift)
         self._reference = self._reference.follow(offset, depth, drift)
@@ -131,10 +132,9 @@ class TrackerOnlyEstimator(_EncoderBased):
         pixel = self.cfg.pixel_sigma * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)
         slice_sigma = self.imaging.slice_thickness / math.sqrt(12.0)
         covariance = np.diag([pixel ** 2, slice_sigma ** 2, pixel ** 2])
-        axis = self.needle.direction / np.linalg.norm(self.needle.direction)
         return StateEstimate(t, self._tip.copy(), self._velocity.copy(), covariance, self.status(t),
-                             confirmed_depth=self._depth_seen, heading=self._heading.heading(axis),
-                             tip_at_rest=self._tip - self._tissue.tip_shift(self._t_seen))
+                             confirmed_depth=self._depth_seen, heading=self._heading.heading(self.needle.axis),
+                             tip_at_rest=self._tip_at_rest.copy())
 
     def status(self, t: float) -> TrackingStatus:
         if self._tip is None or self._misses >= self.cfg.lost_after_misses:

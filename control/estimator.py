@@ -192,7 +192,6 @@ class TipEstimator:
         self._rejections: dict[int, Rejection] = {}   # why _apply rejected an observation (for its event)
         self.tissue = TissueMotion(config.tissue)
         self.heading = HeadingFit(config.heading)     # where the tip heads as the needle advances
-        self._axis = self.needle.direction / np.linalg.norm(self.needle.direction)
         self._residuals: dict[int, tuple] = {}         # (t, depth, residual) of a fused observation, for the coupling
         self._was_confirmed = False
         # forward stick-slip test (control/slip.py): along the axis as the image shows it
@@ -298,7 +297,7 @@ class TipEstimator:
                              covariance=state.P[_P, _P].copy(), status=status,
                              kinematic_offset=state.x[_B].copy(),
                              confirmed_depth=state.confirmed_depth, elevation_drift=state.drift,
-                             heading=self.heading.heading(self._axis), tip_at_rest=state.x[_P].copy())
+                             heading=self.heading.heading(self.needle.axis, state.drift), tip_at_rest=state.x[_P].copy())
 
     def status(self, t: float) -> TrackingStatus:
         return self._status(self._latest_state(t), t)

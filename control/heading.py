@@ -9,7 +9,11 @@ from its calibration is passed by 0.3 mm before the loop thinks it is there.
 
 `HeadingFit` keeps (needle depth, estimated tip) pairs of a tracked tip, with the tissue at rest,
 and fits the tip's motion per metre of insertion over the last `travel` of it: a straight line by
-least squares, its direction the heading. The fit stands only when the samples span `min_travel`
+least squares, its direction the heading. Only the image's own components (lateral x and depth z)
+are fitted: the tip's elevation comes from the echo fit and from where the probe was, so its slope
+is noise and lag (out of plane at 45 deg with bending it turned a fitted heading 12 deg from the
+true tangent where the calibrated axis was 3 deg off). The elevation slope is the calibrated axis's
+plus the elevation drift the estimator measured, the same rate its prediction moves the tip by. The fit stands only when the samples span `min_travel`
 and the tip moved at least `min_rate` of the needle's advance (a tip that stays put while the
 needle advances is not heading anywhere: the progress check deals with that), and within
 `max_turn_deg` of the calibrated axis; otherwise the calibrated axis is the heading.
@@ -37,7 +41,7 @@ class HeadingConfig(StrictModel):
 
 
 class HeadingFit:
-    """Feed `add(depth, tip)` with each tracked tip (tissue at rest); read `heading(axis)`."""
+    """Feed `add(depth, tip)` with each tracked tip (tissue at rest); read `heading(axis, drift)`."""
 
     def __init__(self, cfg: HeadingConfig | None = None):
         self.cfg = cfg or HeadingConfig()
@@ -52,8 +56,9 @@ class HeadingFit:
         while self._samples and self._samples[0][0] < depth - self.cfg.travel:
             self._samples.popleft()
 
-    def heading(self, axis: np.ndarray) -> np.ndarray:
-        """The fitted heading, or `axis` (the calibrated one, unit) where no fit stands."""
+    def heading(self, axis: np.ndarray, elevation_drift: float = 0.0) -> np.ndarray:
+        """The fitted heading, or `axis` (the calibrated one, unit) where no fit stands.
+        `elevation_drift`: the tip's elevation drift per metre of insertion beside the axis's own."""
         axis = np.asarray(axis, float)
         if self.cfg.travel <= 0 or len(self._samples) < 3:
             return axis
@@ -63,6 +68,7 @@ class HeadingFit:
         p = np.array([tip for _, tip in self._samples])
         ds = s - s.mean()
         slope = (ds @ (p - p.mean(axis=0))) / float(ds @ ds)
+        slope[1] = axis[1] + elevation_drift
         rate = float(np.linalg.norm(slope))
         if rate < self.cfg.min_rate:
             return axis

@@ -26,6 +26,16 @@ class NeedleModel:
     def from_config(cls, config: NeedleKinematics) -> "NeedleModel":
         return cls(np.asarray(config.entry_point, float), np.asarray(config.direction, float))
 
+    @property
+    def axis(self) -> np.ndarray:
+        """The insertion axis as a unit vector (a calibrated direction need not be one)."""
+        return self.direction / np.linalg.norm(self.direction)
+
+    def way(self, heading: np.ndarray | None = None) -> np.ndarray:
+        """The way the tip moves: its estimated heading (control/heading.py) where there is one,
+        else the axis."""
+        return self.direction if heading is None else np.asarray(heading)
+
     def kinematic_tip(self, depth: float) -> np.ndarray:
         return self.entry_point + depth * self.direction
 
@@ -35,12 +45,11 @@ class NeedleModel:
     def along_path_distance(self, tip: np.ndarray, target: np.ndarray, heading: np.ndarray | None = None) -> float:
         """How much further the needle must insert so the tip reaches the target's depth along its
         path: along the tip's heading where one is estimated (control/heading.py), else the axis."""
-        way = self.direction if heading is None else np.asarray(heading)
-        return float(way @ (np.asarray(target) - np.asarray(tip)))
+        return float(self.way(heading) @ (np.asarray(target) - np.asarray(tip)))
 
     def lateral_miss(self, tip: np.ndarray, target: np.ndarray, heading: np.ndarray | None = None) -> float:
         """Distance from the target to the line the tip moves along (what insertion cannot correct)."""
-        way = self.direction if heading is None else np.asarray(heading)
+        way = self.way(heading)
         delta = np.asarray(target) - np.asarray(tip)
         return float(np.linalg.norm(delta - (way @ delta) * way))
 

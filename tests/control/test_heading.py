@@ -42,6 +42,20 @@ def test_a_bending_needle_heads_along_its_path_not_its_axis():
     assert _angle(fit.heading(AXIS), tangent) < 0.8
 
 
+def test_the_elevation_slope_is_the_axis_and_drift_not_the_fitted_elevation():
+    # out of plane the tip's elevation comes from the echo fit and where the probe was: a slope in it
+    # that the needle does not have must not turn the heading; the measured drift does
+    axis = np.array([np.cos(np.radians(45)), np.sin(np.radians(45)), 0.0]) * np.cos(np.radians(20)) \
+        + np.array([0.0, 0.0, np.sin(np.radians(20))])
+    fit = HeadingFit()
+    for s in np.arange(0.02, 0.03, 1e-4):
+        fit.add(s, s * axis + np.array([0.0, 0.3 * (s - 0.02), 0.0]))   # an elevation lagging the tip
+    assert _angle(fit.heading(axis), axis) < 0.1
+    drift = 0.05
+    drifting = axis + np.array([0.0, drift, 0.0])
+    assert _angle(fit.heading(axis, drift), drifting) < 0.1
+
+
 def test_no_fit_stands_on_too_little_travel_or_a_tip_that_does_not_move_with_the_needle():
     short = HeadingFit()
     for s in np.arange(0.02, 0.023, 1e-4):
