@@ -23,6 +23,18 @@ up, 0.7 mm over 30 s in a development run). The target moves by the median of th
 this image (a patch not taken has no news); a patch not taken for RESEED_AFTER images, or one that
 disagrees with the others by more than MAX_DISAGREEMENT, is put back at the consensus with a renewed
 template there (from two taken patches on).
+
+The patches see the tissue's speckle only near the elevation where the target was marked: the
+speckle is that of the slice the plane cuts, and it changes as the plane moves in elevation. Out of
+plane the probe travels with the tip (about 0.7 mm per mm of insertion at 45 deg) and sweeps +-1 mm
+in a search; there every template decorrelated within a few images, matches weakened below
+MIN_CORRELATION for 30 images, and a patch left searching so long accepted a 17 mm jump onto other
+speckle (MAX_STEP per image not taken): the target moved 10 mm and the needle stopped 1.3 mm short
+(a development run). Renewing templates as the plane moves does not help: each renewal adds its
+match error, 0.5 mm over a 4 s search. So the target follows the image only while the plane is
+within half the slice thickness of the marking plane (`reach`); beyond it the target holds where it
+was last followed, and the patches pick up again when the plane comes back. A limitation, stated:
+out of plane, tissue motion is not followed once the probe has left the marking plane.
 """
 from __future__ import annotations
 
@@ -145,6 +157,8 @@ class TissueTarget:
         self.anchor_offsets = patch_offsets(imaging, direction)
         self.patches: list[_Patch] = []
         self.displacement = np.zeros(3)
+        self.reach = imaging.slice_thickness / 2.0     # m of elevation from the marking plane (above)
+        self.marking_elevation: float | None = None
 
     @property
     def target(self) -> np.ndarray:
@@ -158,11 +172,18 @@ class TissueTarget:
     def init(self, frame, pose) -> None:
         """Mark the target in the first image (`pose`: the probe pose from the encoders)."""
         self.patches = [_Patch(self.imaging, self.target0 + offset, frame, pose) for offset in self.anchor_offsets]
+        self.marking_elevation = float(pose.y)
+
+    def in_reach(self, pose) -> bool:
+        """Whether the plane is near enough the marking plane in elevation for the patches' speckle."""
+        return self.marking_elevation is not None and abs(float(pose.y) - self.marking_elevation) <= self.reach
 
     def update(self, frame, pose) -> np.ndarray:
         """The target now, from this image."""
         if not self.patches:
             self.init(frame, pose)
+            return self.target
+        if not self.in_reach(pose):
             return self.target
         for patch in self.patches:
             patch.update(frame, pose)

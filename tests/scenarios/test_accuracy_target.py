@@ -77,3 +77,31 @@ def test_tracked_target_keeps_up_while_the_probe_follows_the_tip_out_of_the_firs
         errors.append(np.linalg.norm(tracked.update(scanner.read(), world.probe_pose()) - world.tissue_point(target)))
     assert sum(p.refreshes for p in tracked.patches) > 0
     assert max(errors) < 0.3e-3 and np.mean(errors) < 0.2e-3
+
+
+def test_tracked_target_holds_while_the_plane_is_away_from_where_it_was_marked():
+    """Out of plane the probe travels with the tip and a search sweeps it in elevation and laterally:
+    the speckle the patches were taken on is gone, so the target holds (static tissue here) instead
+    of following matches on other speckle; back near the marking plane it follows the image again."""
+    import math
+
+    world = World(WorldConfig(case="out_of_plane"), seed=3)
+    scanner = SimulatedScanner(world)
+    imaging = ImagingModel(world.geometry, np.zeros(3), 2e-3)
+    target = world.entry + 0.05 * world.direction
+    tracked = TissueTarget(imaging, target, world.direction)
+    tracked.init(scanner.read(), world.probe_pose())
+    errors, held = [], []
+    for k in range(240):                      # 8 s: 4 s travelling 8 mm in elevation, 4 s sweeping +-1 mm
+        t = k / 30.0
+        y = 2e-3 * min(t, 4.0) + (1e-3 * math.sin(2 * math.pi * (t - 4.0) / 2.0) if t > 4.0 else 0.0)
+        world.axes["probe_y"].reset(y)
+        world.axes["probe_x"].reset(1e-3 * math.sin(2 * math.pi * t / 2.0))
+        world.step(1.0 / 30.0)
+        now = tracked.update(scanner.read(), world.probe_pose())
+        errors.append(np.linalg.norm(now - target))
+        assert tracked.in_reach(world.probe_pose()) == (abs(y) <= 1e-3)
+        if abs(y) > 1e-3:
+            held.append(now)
+    assert len(held) > 200 and np.ptp(held, axis=0).max() == 0.0     # no news out of reach
+    assert max(errors) < 0.2e-3             # 0.18 mm while the plane left the marking plane at 2 mm/s
