@@ -7,14 +7,20 @@ from needle.drivers.us_source.simulated import SimulatedScanner
 from needle.scenarios.run.target_tracking import TissueTarget
 
 
-def test_tracked_target_follows_the_tissue_motion_in_the_plane():
-    world = World(WorldConfig(case="in_plane_moving", tissue_motion_amplitude=(0.0, 0.0, 2e-3),
-                              tissue_motion_period=4.0), seed=2)
+def _marked(world: World, slice_thickness: float):
+    """A scanner on `world` and a target 50 mm down the needle's axis, marked in its first image."""
     scanner = SimulatedScanner(world)
-    imaging = ImagingModel(world.geometry, np.zeros(3), 3e-3)
+    imaging = ImagingModel(world.geometry, np.zeros(3), slice_thickness)
     target = world.entry + 0.05 * world.direction
     tracked = TissueTarget(imaging, target, world.direction)
     tracked.init(scanner.read(), world.probe_pose())
+    return scanner, target, tracked
+
+
+def test_tracked_target_follows_the_tissue_motion_in_the_plane():
+    world = World(WorldConfig(case="in_plane_moving", tissue_motion_amplitude=(0.0, 0.0, 2e-3),
+                              tissue_motion_period=4.0), seed=2)
+    scanner, target, tracked = _marked(world, 3e-3)
     errors, motion = [], []
     for _ in range(100):                   # 3.3 s: most of a breathing period
         world.step(1.0 / 30.0)
@@ -64,11 +70,7 @@ def test_tracked_target_keeps_up_while_the_probe_follows_the_tip_out_of_the_firs
     import math
 
     world = World(WorldConfig(tissue_motion_amplitude=(0.0, 0.0, 2e-3), tissue_motion_period=4.0), seed=5)
-    scanner = SimulatedScanner(world)
-    imaging = ImagingModel(world.geometry, np.zeros(3), 3e-3)
-    target = world.entry + 0.05 * world.direction
-    tracked = TissueTarget(imaging, target, world.direction)
-    tracked.init(scanner.read(), world.probe_pose())
+    scanner, target, tracked = _marked(world, 3e-3)
     frames, errors = 450, []
     for k in range(frames):
         world.axes["probe_y"].reset(-0.6e-3 * k / frames + 0.1e-3 * math.sin(2 * math.pi * k / 30))
@@ -82,15 +84,11 @@ def test_tracked_target_keeps_up_while_the_probe_follows_the_tip_out_of_the_firs
 def test_tracked_target_holds_while_the_plane_is_away_from_where_it_was_marked():
     """Out of plane the probe travels with the tip and a search sweeps it in elevation and laterally:
     the speckle the patches were taken on is gone, so the target holds (static tissue here) instead
-    of following matches on other speckle; back near the marking plane it follows the image again."""
+    of following matches on other speckle."""
     import math
 
     world = World(WorldConfig(case="out_of_plane"), seed=3)
-    scanner = SimulatedScanner(world)
-    imaging = ImagingModel(world.geometry, np.zeros(3), 2e-3)
-    target = world.entry + 0.05 * world.direction
-    tracked = TissueTarget(imaging, target, world.direction)
-    tracked.init(scanner.read(), world.probe_pose())
+    scanner, target, tracked = _marked(world, 2e-3)
     errors, held = [], []
     for k in range(240):                      # 8 s: 4 s travelling 8 mm in elevation, 4 s sweeping +-1 mm
         t = k / 30.0
