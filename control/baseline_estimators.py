@@ -17,7 +17,9 @@
   tip it reports is the raw observation, and its tip at rest (what the stop compares with the target
   at rest) discounts the same prior coupling. Both fit the tip's heading from their own tips
   (control/heading.py); open loop has the calibrated axis and no tissue motion.
-Both offer what ControlLoop uses of TipEstimator: add_encoder, add_observation, estimate, status.
+Both offer what ControlLoop uses of TipEstimator: add_encoder, add_observation, estimate, status,
+allow_blind_advance (tracker-only reports its tip as held behind the needle past the budget, so the
+supervisor's stuck-tip check works for it as for the fused estimator).
 """
 from __future__ import annotations
 
@@ -49,6 +51,10 @@ class _EncoderBased:
         self.imaging = ImagingModel.from_config(config.probe, geometry)
         self.encoders = EncoderHistory(self.cfg.encoder_history)
         self.on_event = on_event
+        self.blind_advance = config.supervisor.blind_advance
+
+    def allow_blind_advance(self, budget: float) -> None:
+        self.blind_advance = max(self.blind_advance, float(budget))
 
     def add_encoder(self, sample) -> None:
         self.encoders.add(sample)
@@ -89,6 +95,7 @@ class TrackerOnlyEstimator(_EncoderBased):
         super().__init__(*args, **kwargs)
         self._tip: np.ndarray | None = None
         self._tip_at_rest: np.ndarray | None = None   # the tip with the image's tissue motion taken out
+        self._held = False             # the tip is behind the needle by more than the budget
         self._velocity = np.zeros(3)
         self._t_seen = -math.inf
         self._misses = 0
@@ -122,6 +129,7 @@ class TrackerOnlyEstimator(_EncoderBased):
         behind = self._reference.behind(offset, depth, drift)
         self._reference = self._reference.follow(offset, depth, drift)
         self._depth_seen = depth - behind
+        self._held = behind > self.blind_advance
         return ObservationResult(Outcome.ACCEPTED)
 
     def estimate(self, t: float) -> StateEstimate:
@@ -132,9 +140,12 @@ class TrackerOnlyEstimator(_EncoderBased):
         pixel = self.cfg.pixel_sigma * max(self.imaging.geometry.spacing_x, self.imaging.geometry.spacing_z)
         slice_sigma = self.imaging.slice_thickness / math.sqrt(12.0)
         covariance = np.diag([pixel ** 2, slice_sigma ** 2, pixel ** 2])
+        tracking = self.status(t) is TrackingStatus.TRACKING
         return StateEstimate(t, self._tip.copy(), self._velocity.copy(), covariance, self.status(t),
                              confirmed_depth=self._depth_seen, heading=self._heading.heading(self.needle.axis),
-                             tip_at_rest=self._tip_at_rest.copy())
+                             tip_at_rest=self._tip_at_rest.copy(),
+                             held_tip=self._tip_at_rest.copy() if self._held and tracking else None,
+                             seen_tip=self._tip_at_rest.copy() if tracking else None)
 
     def status(self, t: float) -> TrackingStatus:
         if self._tip is None or self._misses >= self.cfg.lost_after_misses:

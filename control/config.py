@@ -85,6 +85,13 @@ class StageLimits(StrictModel):
         return getattr(self, name)
 
 
+# The blind-advance budget a measured stick-slip deficit asks for, as a multiple of it (a run's slips may
+# be larger than those measured): the calibration insertion's largest (scenarios/run/control_setup.py)
+# and a held tip's checked by a withdrawal (control/supervisor.py), each capped at
+# supervisor.blind_advance_max.
+STICK_SLIP_MARGIN = 1.5
+
+
 class EstimatorConfig(StrictModel):
     tip_acceleration_psd: float = Field(1e-5, gt=0, description="white-noise tip acceleration, m^2/s^3")
     offset_drift: float = Field(5e-4, gt=0, description="random walk of the kinematic offset, m/sqrt(s)")
@@ -178,6 +185,13 @@ class SupervisorConfig(StrictModel):
                                                  "plausibility.slip_allowance to: a tip that stays put over more "
                                                  "stage travel than this is read as a false lock, whatever the "
                                                  "tissue, m")
+    stuck_check_distance: float = Field(5e-4, ge=0,
+                                        description="a tip the image shows held behind the needle past the budget is "
+                                                    "checked by withdrawing the needle this far past the deficit, the "
+                                                    "probe held: a tip that moves back with it is the needle's, held "
+                                                    "by friction, and the budget rises to STICK_SLIP_MARGIN times the "
+                                                    "deficit (up to blind_advance_max); one that does not is not the "
+                                                    "tip (TIP_UNCONFIRMED). m (0: no check, the search times out)")
     follow_margin: float = Field(0.5, ge=0, lt=1,
                                  description="the tip counts as followable while the probe can bring it within this "
                                              "fraction of the slice half-width of the imaging plane (and inside the "

@@ -59,6 +59,7 @@ class ControlLoop:
         self.mpc = mpc if mpc is not None else NeedleProbeMPC(config, self._emit)
         self.trajectory = TrajectoryGenerator(config, self._emit)
         self.safety = SafetyMonitor(config, self._emit)
+        self._blind_advance = config.supervisor.blind_advance   # the budget the three agree on
         self._latest: dict[str, EncoderSample] = {}
         self._frame_time: Optional[float] = None
         self._tracker_time: Optional[float] = None
@@ -140,6 +141,12 @@ class ControlLoop:
         stages = StageState(measured, {a: self._latest[a].velocity for a in AXES}, self._homed)
         before = self.mode
         intent = self.supervisor.step(t, stages, estimate)
+        if self.supervisor.blind_advance > self._blind_advance:
+            # a stuck-tip check raised the budget: the estimator's progress check and the safety
+            # layer's (itself capped at blind_advance_max) take it too
+            self._blind_advance = self.supervisor.blind_advance
+            self.estimator.allow_blind_advance(self._blind_advance)
+            self.safety.allow_blind_advance(self._blind_advance)
         if (before is Mode.QUICK_STOP and self.mode is Mode.IDLE) or (before is Mode.HOMING and self.mode is not before):
             # after an operator reset, or after the drives homed themselves (they moved, we did
             # not command them), setpoints restart from where the stages really are
@@ -161,7 +168,8 @@ class ControlLoop:
         problem = MPCProblem(np.array(inp.current_position), np.array(inp.current_velocity),
                              np.array(inp.current_acceleration), estimate.tip_position,
                              target_depth, self._overshoot_sign(intent, start["needle"][0]),
-                             intent.needle_speed_bounds, intent.probe_offsets, self.config.supervisor.probe_contact_z)
+                             intent.needle_speed_bounds, intent.probe_offsets, self.config.supervisor.probe_contact_z,
+                             intent.probe_holds)
         moving = self.mode in MOTION_MODES
         result = self.mpc.solve(t, problem) if moving else self.mpc.fallback(t, problem, status="hold")
         verdict = self.safety.check_plan(t + self.config.mpc.dt, self.mode, start, result.reference, estimate,
@@ -217,7 +225,7 @@ class ControlLoop:
         return intent
 
     def _overshoot_sign(self, intent: Intent, depth: float) -> float:
-        if intent.mode is Mode.RETRACT:
+        if intent.mode in (Mode.RETRACT, Mode.STUCK_CHECK):
             return -1.0
         if intent.mode is Mode.APPROACH:
             return 1.0 if intent.needle_target_depth >= depth else -1.0

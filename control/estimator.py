@@ -131,6 +131,9 @@ class _FilterState:
     sightings: tuple = ()                # Sightings of the last IMAGE_FIXED_WINDOW s (plausibility.fixed_in_image)
     slip_innovations: tuple = ()         # last along-axis innovations of the confirmed track (control/slip.py)
     scatter: InnovationScatter = InnovationScatter()   # the fused innovations' measured scatter (control/scatter.py)
+    held: Optional[tuple] = None         # (t, point in W, tissue at rest) of the latest observation refused
+                                         # for not moving with the needle, until one is fused
+    seen: Optional[tuple] = None         # (t, point) of the latest one fused, a candidate, or refused so
 
 
 NOT_SIGHTINGS = ("coasting", "lost")   # tracker statuses whose box the model did not find in this frame
@@ -297,7 +300,19 @@ class TipEstimator:
                              covariance=state.P[_P, _P].copy(), status=status,
                              kinematic_offset=state.x[_B].copy(),
                              confirmed_depth=state.confirmed_depth, elevation_drift=state.drift,
-                             heading=self.heading.heading(self.needle.axis, state.drift), tip_at_rest=state.x[_P].copy())
+                             heading=self.heading.heading(self.needle.axis, state.drift), tip_at_rest=state.x[_P].copy(),
+                             held_tip=self._lately(state.held, t), seen_tip=self._lately(state.seen, t))
+
+    def _lately(self, sighting: Optional[tuple], t: float) -> Optional[np.ndarray]:
+        """The point of a (t, point) sighting no older than lost_after_silence at t."""
+        if sighting is None or t - sighting[0] > self.cfg.lost_after_silence:
+            return None
+        return sighting[1].copy()
+
+    def allow_blind_advance(self, budget: float) -> None:
+        """Raise the blind-advance budget (never lower it): the supervisor checked that a tip held
+        behind the needle is the needle's (control/supervisor.py, STUCK_CHECK)."""
+        self.blind_advance = max(self.blind_advance, float(budget))
 
     def status(self, t: float) -> TrackingStatus:
         return self._status(self._latest_state(t), t)
@@ -444,7 +459,7 @@ class TipEstimator:
             behind = state.reference.behind(offset, depth, self.region.offset_drift(depth),
                                             slack=self.pcfg.consistency_tolerance)
             if behind > self.blind_advance:
-                return self._reject(state, obs, self._no_progress(behind))
+                return self._reject(state, obs, self._no_progress(behind), held=z_rest)
             consistent = state.candidate is not None and self._consistent(state.candidate, sighting, obs.confidence)
             streak = state.streak + 1 if consistent else 1
             mean = offset if offset is None or streak == 1 or state.candidate_offset is None else \
@@ -452,7 +467,7 @@ class TipEstimator:
             pending = (state.pending_echoes if streak > 1 else ()) + self._echo_sample(obs, z_rest, depth)
             if streak < self.pcfg.confirm_observations:
                 return replace(state, streak=streak, candidate=sighting, candidate_offset=mean, rejections=0,
-                               misses=0, pending_echoes=pending), d2, Outcome.CANDIDATE
+                               misses=0, pending_echoes=pending, seen=(obs.t_acquired, z_rest.copy())), d2, Outcome.CANDIDATE
             # a new track must not be a box stuck in the image that the searching probe drags along
             image_fixed = fixed_in_image(state.sightings, self.cfg.pixel_sigma * max(g.spacing_x, g.spacing_z))
             if image_fixed is not None:
@@ -464,7 +479,7 @@ class TipEstimator:
                 state.offset + OFFSET_SMOOTHING * (offset - state.offset)
         behind = state.reference.behind(smoothed, depth, self.region.offset_drift(depth))
         if behind > self.blind_advance:
-            return self._reject(state, obs, self._no_progress(behind))
+            return self._reject(state, obs, self._no_progress(behind), held=z_rest)
         reference = state.reference.follow(smoothed, depth, self.region.offset_drift(depth))
         if state.confirmed:
             echoes = state.echoes + self._echo_sample(obs, z_rest, depth)
@@ -490,7 +505,8 @@ class TipEstimator:
         del elevation["fix"]
         # a slip's jump is not the tracker's noise
         scatter = state.scatter.restart() if id(obs) in self._slips else state.scatter.add(innovation)
-        return (replace(state, x=x, P=P, rejections=0, misses=0, last_accept=obs.t_acquired, lost_widened=False,
+        return (replace(state, x=x, P=P, rejections=0, misses=0, last_accept=obs.t_acquired, lost_widened=False, held=None,
+                        seen=(obs.t_acquired, z_rest.copy()),
                         scatter=scatter,
                         confirmed=True, streak=0, candidate=sighting, candidate_offset=None, offset=smoothed,
                         reference=reference, confirmed_depth=depth - max(0.0, behind), echoes=echoes,
@@ -572,9 +588,13 @@ class TipEstimator:
             drift = drift_rate(fixes, cfg)
         return {"fix": fix, "echo_peak": peak, "curvature": curvature, "drift_fixes": fixes, "drift": drift}
 
-    def _reject(self, state: _FilterState, obs: TipObservation, rejection: Rejection):
+    def _reject(self, state: _FilterState, obs: TipObservation, rejection: Rejection,
+                held: Optional[np.ndarray] = None):
+        """Refuse `obs`; `held`: where it put the tip, for one refused for not moving with the needle."""
         self._rejections[id(obs)] = rejection
         state = replace(state, rejections=state.rejections + 1, streak=0, candidate=None)
+        if held is not None:
+            state = replace(state, held=(obs.t_acquired, held.copy()), seen=(obs.t_acquired, held.copy()))
         return self._widen_if_lost(state, obs.t_acquired), float("nan"), Outcome.IMPLAUSIBLE
 
     def _no_progress(self, behind: float) -> Rejection:

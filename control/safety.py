@@ -38,8 +38,8 @@ from needle.control.supervisor import MOVING_AXES, Mode, tip_sigma_max
 from needle.types import AXES, StageCommand, StateEstimate, TrackingStatus
 
 SOURCE = "control.safety"
-IMAGING_MODES = frozenset({Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH, Mode.TARGET_REACHED})
-TRACKING_MODES = frozenset({Mode.INSERT, Mode.SEARCH})
+IMAGING_MODES = frozenset({Mode.INSERT, Mode.TRACKING_LOST, Mode.SEARCH, Mode.STUCK_CHECK, Mode.TARGET_REACHED})
+TRACKING_MODES = frozenset({Mode.INSERT, Mode.SEARCH, Mode.STUCK_CHECK})
 ENCODER_JUMP_SLACK = 2e-4   # m: encoder quantisation and sampling jitter on top of what the axis can move
 
 
@@ -86,9 +86,17 @@ class SafetyMonitor:
         # the supervisor stops the needle before the budget; this independent check allows one plan
         # step at the top insertion speed on top
         sup = config.supervisor
-        self._blind_allowance = sup.blind_advance + sup.insertion_speed_range[1] * config.mpc.dt
+        self._step_allowance = sup.insertion_speed_range[1] * config.mpc.dt
+        self._blind_allowance = sup.blind_advance + self._step_allowance
+        self._check_from: Optional[float] = None   # needle depth when a stuck-tip check began (STUCK_CHECK)
         self._region = TipRegion(config)
         self._largest_lag = config.needle.axial_lag_time * sup.insertion_speed_range[1]
+
+    def allow_blind_advance(self, budget: float) -> None:
+        """Raise the blind-advance budget (a held tip the supervisor checked: control/supervisor.py,
+        STUCK_CHECK), never past the configured blind_advance_max, whoever asks."""
+        budget = min(float(budget), self.config.supervisor.blind_advance_max)
+        self._blind_allowance = max(self._blind_allowance, budget + self._step_allowance)
 
     # -------------------------------------------------------------- set-up
     def reset(self, t: float, positions: Mapping[str, float], velocities: Mapping[str, float] | None = None) -> None:
@@ -169,6 +177,10 @@ class SafetyMonitor:
     def _check(self, t, mode, previous, commands, estimate, dt, stage, remember) -> Verdict:
         faults: list[Fault] = []
         needle = commands.get("needle")
+        if mode is not Mode.STUCK_CHECK:
+            self._check_from = None
+        elif self._check_from is None:
+            self._check_from = previous["needle"].position   # where the needle stood when the check began
         needle_blocked, reason = self._needle_blocked(t, mode, estimate, None if needle is None else needle.position)
         if not self.tripped:
             for axis in AXES:
@@ -178,6 +190,11 @@ class SafetyMonitor:
                     continue
                 allowed = axis in MOVING_AXES.get(mode, ()) and not (axis == "needle" and needle_blocked)
                 why = reason if axis == "needle" and needle_blocked else f"mode {mode.value}"
+                if axis == "needle" and mode is Mode.STUCK_CHECK and \
+                        command.position > self._check_from + self.cfg.position_tolerance:
+                    # the check withdraws the needle; it never advances on the tip it is checking
+                    allowed, why = False, (f"mode STUCK_CHECK: the needle only withdraws (from "
+                                           f"{self._check_from * 1e3:.3f} mm)")
                 problem = self._violation(axis, command, previous[axis], dt, allowed, why, t)
                 if problem is not None:
                     faults.append(self._fault(t, problem[0], f"{stage}: {axis}: {problem[1]}", axis=axis,

@@ -6,6 +6,8 @@ TARGET_REACHED -> retarget (the tip fell short of the target during the hold, or
        overshoot rule, went past it) -> INSERT
 INSERT -> TRACKING_LOST (needle brakes) -> SEARCH (probe sweeps around the predicted tip)
        -> reacquired -> INSERT
+SEARCH -> stuck tip (the image shows a tip held behind the needle past the budget) -> STUCK_CHECK
+       (the needle withdraws past the deficit, the probe held) -> the tip moved back with it -> SEARCH
 any active mode -> FAULT -> QUICK_STOP -> (operator reset) -> IDLE
 
 The needle never advances while the tip estimate's largest 1-sigma exceeds `max_tip_sigma`, while
@@ -15,6 +17,21 @@ search. Insertion resumes only on a confirmed tip with budget left. Named stops 
 stop): TIP_UNCONFIRMED (the search, or the budget, ran out for `search_timeout`), TIP_UNREACHABLE (the
 probe cannot follow the predicted tip: a probe axis at its limit), TARGET_UNREACHABLE (the needle is
 at its depth limit short of the target). Every mode change is an Event.
+
+Stuck tip: friction can hold the tip while the stage goes on until the tissue gives, by more than the
+budget (the calibration insertion saw only a few slips), and a needle that stops on it waits for a
+slip that never comes. A false lock (the tracker on a fixed feature) looks the same from the image:
+a tip that stays put while the needle advances. So the supervisor asks the tissue: with the image
+showing a held tip for STUCK_SETTLE while searching, it withdraws the needle (only the needle, and
+only back: the safety layer holds it to that) by the deficit (the blind travel and the compression
+lag at the stop, which the held tip's deficit takes up while the needle stands) plus
+`stuck_check_distance`. A tip held
+by friction comes back with the needle once the compression is gone; a fixed feature does not move,
+nor does a box fixed in the image, since the probe stands still. A tip that moved back by half the
+check distance (along the axis, as the image shows it) is the needle's: the budget rises to
+STICK_SLIP_MARGIN times the deficit (at most `blind_advance_max`; the estimator and the safety layer
+take the same budget from the control loop) and the search goes on, ending as any other on a
+confirmed tip with budget left. One that did not is a named stop, TIP_UNCONFIRMED.
 
 Elevation: while inserting, the probe leads the tip by the elevation drift the estimator has seen
 (per metre of insertion) and dithers a little in elevation, so the tip's echo samples both flanks of
@@ -37,11 +54,12 @@ import numpy as np
 from needle.events import Event, Fault, Severity
 from needle.geometry import ImageGeometry
 
-from needle.control.config import ControlConfig
+from needle.control.config import STICK_SLIP_MARGIN, ControlConfig
 from needle.control.elevation import dither, echo_locates_tip
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel, braking_distance
+from needle.control.plausibility import MIN_IN_IMAGE
 from needle.control.reachability import Workspace
-from needle.types import StateEstimate, TrackingStatus
+from needle.types import PROBE_AXES, StateEstimate, TrackingStatus
 
 SOURCE = "control.supervisor"
 # A search's first elevation sweep spans this many of the tip's elevation sigma while it was last
@@ -53,6 +71,11 @@ SEARCH_START_SIGMAS = 3.0
 # most of a slip's deficit spent, and only advancing makes the tissue give (with half, the seed-1
 # stick-slip run searched 10 s on a tip it saw and stopped, TIP_UNCONFIRMED).
 RESUME_BUDGET_FRACTION = 0.25
+# s of a search with the image showing a held tip before the stuck-tip check starts (a tip seen again
+# after an occlusion settles first), and the least s at the check's depth before it is judged (the
+# tissue's lag brings the tip back after the stage: at least LAG_SETTLE time constants of it)
+STUCK_SETTLE = 0.5
+LAG_SETTLE = 3.0
 
 
 class Mode(str, Enum):
@@ -64,6 +87,7 @@ class Mode(str, Enum):
     RETRACT = "RETRACT"
     TRACKING_LOST = "TRACKING_LOST"
     SEARCH = "SEARCH"
+    STUCK_CHECK = "STUCK_CHECK"
     FAULT = "FAULT"
     QUICK_STOP = "QUICK_STOP"
 
@@ -78,6 +102,8 @@ class Trigger(str, Enum):
     NEEDLE_STOPPED = "needle_stopped"    # the needle has braked to rest
     REACQUIRED = "reacquired"            # tracking again with a tight estimate
     SEARCH_TIMEOUT = "search_timeout"
+    STUCK_TIP = "stuck_tip"              # searching, the image shows a tip held behind the needle past the budget
+    STUCK_VERIFIED = "stuck_verified"    # the held tip moved back with the needle's withdrawal
     RETRACT = "retract"                  # operator, or hold_time elapsed at the target
     RETRACTED = "retracted"
     FAULT = "fault"                      # a Fault from the safety layer or a driver
@@ -86,13 +112,15 @@ class Trigger(str, Enum):
 
 
 # Modes in which stages may be commanded to move (the safety layer enforces the same list).
-MOTION_MODES = frozenset({Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH})
-# Which axes may move in each motion mode (the needle never moves in SEARCH).
+MOTION_MODES = frozenset({Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH, Mode.STUCK_CHECK})
+# Which axes may move in each motion mode (the needle never moves in SEARCH; in STUCK_CHECK only the
+# needle, and only back).
 MOVING_AXES = {
     Mode.APPROACH: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
     Mode.INSERT: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
     Mode.RETRACT: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
     Mode.SEARCH: frozenset({"probe_x", "probe_y", "probe_z"}),
+    Mode.STUCK_CHECK: frozenset({"needle"}),
 }
 
 _FAULTABLE = [m for m in Mode if m not in (Mode.FAULT, Mode.QUICK_STOP)]
@@ -108,6 +136,9 @@ TRANSITIONS: tuple[tuple[Mode, Trigger, Mode], ...] = (
     (Mode.SEARCH, Trigger.REACQUIRED, Mode.INSERT),
     (Mode.SEARCH, Trigger.SEARCH_TIMEOUT, Mode.FAULT),
     (Mode.SEARCH, Trigger.RETRACT, Mode.RETRACT),
+    (Mode.SEARCH, Trigger.STUCK_TIP, Mode.STUCK_CHECK),
+    (Mode.STUCK_CHECK, Trigger.STUCK_VERIFIED, Mode.SEARCH),
+    (Mode.STUCK_CHECK, Trigger.RETRACT, Mode.RETRACT),
     (Mode.TARGET_REACHED, Trigger.RETRACT, Mode.RETRACT),
     (Mode.TARGET_REACHED, Trigger.RETARGET, Mode.INSERT),
     (Mode.RETRACT, Trigger.RETRACTED, Mode.IDLE),
@@ -143,6 +174,17 @@ class Intent:
     probe_offsets: np.ndarray
     target: np.ndarray
     needle_may_advance: bool
+    probe_holds: bool = False   # the probe stands where it is (a held tip in view, STUCK_CHECK)
+
+
+@dataclass(frozen=True)
+class StuckCheck:
+    """A stuck-tip check: where the image showed the held tip when it began (W, tissue at rest), the
+    deficit it was held by (m of blind travel) and the depth the needle withdraws to (m)."""
+
+    start: np.ndarray
+    deficit: float
+    depth: float
 
 
 def tip_sigma_max(estimate: StateEstimate) -> float:
@@ -180,6 +222,15 @@ class Supervisor:
         self._lag = AxialLag(config.needle.axial_lag_time)   # axial compression still to be recovered
         self.workspace = Workspace(config, geometry)
         self._blind_since: Optional[float] = None   # since when the blind-advance budget is spent
+        # the budget in force: the configured one, raised by a stuck-tip check (STUCK_CHECK, above)
+        self.blind_advance = self.cfg.blind_advance
+        self._held_since: Optional[float] = None    # since when a searching image shows a held tip
+        self._check: Optional[StuckCheck] = None
+        self._moved_back = 0.0                      # the held tip's return along the axis in the check, m
+        self._lag_at_stop = 0.0                     # the compression lag when the needle last stopped, m
+        self._at_check_depth: Optional[float] = None  # when the check's withdrawal ended
+        d = self.needle.direction
+        self._axis_in_image = float(d[0] ** 2 + d[2] ** 2) >= MIN_IN_IMAGE   # the image sees its motion
         self._blind_logged = False
         self._stops_reported: set[str] = set()     # named stops already reported (until a reset)
 
@@ -218,8 +269,11 @@ class Supervisor:
         old, self.mode, self._entered = self.mode, new, t
         if new is Mode.IDLE:
             self._stops_reported.clear()
+        if new is Mode.TRACKING_LOST:
+            self._lag_at_stop = self.lag
         if new is Mode.INSERT:
             self._lost_since = None
+            self._held_since = None
         if new is Mode.SEARCH:
             self._search_side = -1.0 if self._drift < 0.0 else 1.0
             half_slice = self.config.probe.slice_thickness / 2.0
@@ -274,10 +328,14 @@ class Supervisor:
                     and tip_sigma_max(estimate) <= cfg.max_tip_sigma
                     and self._budget_left(self.blind_travel(stages, estimate))):
                 fired.append(Trigger.REACQUIRED)
+            elif self._stuck_tip(t, stages, estimate):
+                fired.append(Trigger.STUCK_TIP)
             elif t - self._entered > cfg.search_timeout:
                 self._named_stop(t, "TIP_UNCONFIRMED", f"no confirmed tip after searching {cfg.search_timeout:.1f} s; "
                                  "the needle does not advance again", stages)
                 fired.append(Trigger.SEARCH_TIMEOUT)
+        elif mode is Mode.STUCK_CHECK:
+            fired += self._judge_stuck_tip(t, stages, estimate)
         elif mode is Mode.TARGET_REACHED:
             if cfg.hold_time is not None and t - self._entered >= cfg.hold_time:
                 fired.append(Trigger.RETRACT)
@@ -351,7 +409,7 @@ class Supervisor:
             self._lost_since = t
         lost_too_long = self._lost_since is not None and t - self._lost_since > self.cfg.lost_timeout
         return (lost_too_long or tip_sigma_max(estimate) > self.cfg.max_tip_sigma or bool(self._faults)
-                or self.blind_travel(stages, estimate) > self.cfg.blind_advance)
+                or self.blind_travel(stages, estimate) > self.blind_advance)
 
     def blind_travel(self, stages: StageState, estimate: StateEstimate) -> float:
         """How far past the depth the last confirmed tip observation accounts for the needle will be
@@ -364,7 +422,7 @@ class Supervisor:
 
     def _budget_left(self, travel: float) -> bool:
         """Whether RESUME_BUDGET_FRACTION of the blind-advance budget is left to spend at this blind travel."""
-        return travel <= self.cfg.blind_advance * (1.0 - RESUME_BUDGET_FRACTION)
+        return travel <= self.blind_advance * (1.0 - RESUME_BUDGET_FRACTION)
 
     def _watch_budget(self, t: float, stages: StageState, estimate: StateEstimate) -> None:
         """The budget spent for search_timeout in all (however often the mode changes meanwhile) is a
@@ -374,14 +432,14 @@ class Supervisor:
             self._blind_since, self._blind_logged = None, False
             return
         travel = self.blind_travel(stages, estimate)
-        if travel > cfg.blind_advance:
+        if travel > self.blind_advance:
             if self._blind_since is None:
                 self._blind_since = t
                 depth = estimate.confirmed_depth
                 self._emit(Event(t, SOURCE, "BLIND_ADVANCE",
                                  f"the needle would be {travel * 1e3:.2f} mm past the depth the last confirmed tip "
                                  f"accounts for ({'none yet' if depth is None else f'{depth * 1e3:.2f} mm'}; budget "
-                                 f"{cfg.blind_advance * 1e3:.2f} mm): it stops and the probe searches",
+                                 f"{self.blind_advance * 1e3:.2f} mm): it stops and the probe searches",
                                  Severity.WARNING, {"blind_travel_m": travel}))
             elif t - self._blind_since > cfg.search_timeout and not self._blind_logged:
                 self._blind_logged = True
@@ -389,6 +447,65 @@ class Supervisor:
                                  f"{cfg.search_timeout:.1f} s; the needle does not advance again", stages)
         elif self._budget_left(travel):
             self._blind_since, self._blind_logged = None, False
+
+    def _stuck_tip(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> bool:
+        """Searching: has the image shown a tip held behind the needle, past the budget, for
+        STUCK_SETTLE? Then the check starts (it sets self._check)."""
+        cfg = self.cfg
+        held = None if estimate is None else estimate.held_tip
+        if (held is None or cfg.stuck_check_distance <= 0.0 or not self._axis_in_image
+                or self.blind_advance >= cfg.blind_advance_max
+                or abs(stages.velocity["needle"]) > cfg.stopped_speed
+                or self._budget_left(self.blind_travel(stages, estimate))):
+            self._held_since = None
+            return False
+        if self._held_since is None:
+            self._held_since = t     # the sweep stops: the tip is in view (SEARCH's intent holds the probe)
+        if t - self._held_since < STUCK_SETTLE or not stages.at_rest(cfg.stopped_speed, PROBE_AXES):
+            return False
+        # held at rest, the tip's deficit grew by the compression the tissue gave back: the needle
+        # withdraws past both before the tip can come back (a development run came back 0.15 mm of a
+        # withdrawal that covered the blind travel only)
+        deficit = self.blind_travel(stages, estimate) + self._lag_at_stop
+        self._held_since = None
+        self._check = StuckCheck(np.asarray(held, float).copy(), deficit,
+                                 stages.position["needle"] - deficit - cfg.stuck_check_distance)
+        self._moved_back, self._at_check_depth = 0.0, None
+        self._emit(Event(t, SOURCE, "STUCK_TIP_CHECK",
+                         f"the image shows a tip held {deficit * 1e3:.2f} mm behind the needle (blind travel and the "
+                         f"compression given back; budget {self.blind_advance * 1e3:.2f} mm): the needle withdraws to "
+                         f"{self._check.depth * 1e3:.2f} mm with the probe held, to see whether the tip comes back with it",
+                         Severity.WARNING, {"deficit_m": deficit, "check_depth_m": self._check.depth}))
+        return True
+
+    def _judge_stuck_tip(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> list[Trigger]:
+        """In STUCK_CHECK: the tip the image shows came back along the axis (verified: the budget
+        rises), or the needle stood at the check's depth for STUCK_SETTLE without it (a named stop)."""
+        cfg, check = self.cfg, self._check
+        seen = None if estimate is None else estimate.seen_tip
+        if seen is not None:
+            d_image = self.needle.direction[[0, 2]]
+            back = float((check.start - np.asarray(seen))[[0, 2]] @ d_image) / float(d_image @ d_image)
+            self._moved_back = max(self._moved_back, back)
+        if self._moved_back >= 0.5 * cfg.stuck_check_distance:
+            budget = min(STICK_SLIP_MARGIN * check.deficit, cfg.blind_advance_max)
+            self.blind_advance = max(self.blind_advance, budget)
+            self._emit(Event(t, SOURCE, "STUCK_TIP_VERIFIED",
+                             f"the held tip came back {self._moved_back * 1e3:.2f} mm with the needle: friction held "
+                             f"it; the blind-advance budget is now {self.blind_advance * 1e3:.2f} mm", Severity.INFO,
+                             {"moved_back_m": self._moved_back, "blind_advance_m": self.blind_advance}))
+            return [Trigger.STUCK_VERIFIED]
+        s = stages.position["needle"]
+        if s <= check.depth + cfg.approach_tolerance and abs(stages.velocity["needle"]) <= cfg.stopped_speed:
+            self._at_check_depth = t if self._at_check_depth is None else self._at_check_depth
+        settle = max(STUCK_SETTLE, LAG_SETTLE * self.config.needle.axial_lag_time)
+        if ((self._at_check_depth is not None and t - self._at_check_depth >= settle)
+                or t - self._entered > cfg.search_timeout):
+            self._named_stop(t, "TIP_UNCONFIRMED", f"the tip the image shows came back only "
+                             f"{self._moved_back * 1e3:.2f} mm with a {(check.deficit + cfg.stuck_check_distance) * 1e3:.2f} mm "
+                             f"withdrawal of the needle (at least {0.5 * cfg.stuck_check_distance * 1e3:.2f} mm for a tip "
+                             "held by friction): it is not the needle's tip; the needle does not advance again", stages)
+        return []
 
     def _probe_at_limit(self, stages: StageState) -> str:
         """Which probe axes stand at a software limit (within the approach tolerance), as text."""
@@ -406,14 +523,14 @@ class Supervisor:
         target), and can the needle still reach the target? If not, a named stop."""
         cfg = self.cfg
         remaining = self.remaining(estimate)
-        ahead = float(np.clip(remaining, 0.0, cfg.blind_advance))
+        ahead = float(np.clip(remaining, 0.0, self.blind_advance))
         way = self.needle.direction if estimate.heading is None else estimate.heading
         problem = self.workspace.follow_problem(estimate.tip_position + way * ahead)
         if problem is not None:
             self._named_stop(t, "TIP_UNREACHABLE", f"the probe can no longer follow the tip: {problem}", stages)
             return True
         s, limit = stages.position["needle"], self.workspace.depth_limit()
-        if s + remaining > limit + cfg.target_tolerance and s >= limit - cfg.blind_advance:
+        if s + remaining > limit + cfg.target_tolerance and s >= limit - self.blind_advance:
             self._named_stop(t, "TARGET_UNREACHABLE", f"the needle is at {s * 1e3:.1f} mm, its depth limit "
                              f"{limit * 1e3:.1f} mm (limits.insertion_depth_limit), and the target is "
                              f"{remaining * 1e3:.1f} mm further")
@@ -452,10 +569,13 @@ class Supervisor:
             offsets[:, 1] = lead + (dither(t + tau, self.elevation) if dithers else 0.0)
         elif mode is Mode.RETRACT:
             target_depth, bounds = 0.0, (-cfg.retract_speed, 0.0)
-        elif mode is Mode.SEARCH:
+        elif mode is Mode.STUCK_CHECK and self._check is not None:
+            target_depth, bounds = self._check.depth, (-cfg.correction_speed, 0.0)
+        elif mode is Mode.SEARCH and self._held_since is None:
             offsets = self.search_offsets(t - self._entered + dt * np.arange(1, horizon + 1))
         return Intent(mode, MOVING_AXES.get(mode, frozenset()), float(target_depth), bounds, offsets,
-                      self.target, advance)
+                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK
+                      or (mode is Mode.SEARCH and self._held_since is not None))
 
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
         """Sweep around the predicted tip: elevation back and forth (first to the side the drift points

@@ -167,6 +167,12 @@ class StateEstimate:
     # the tip with the tissue at rest (tip_position less the tissue motion the tip was carried by);
     # None: tip_position (an estimator that does not follow tissue motion)
     tip_at_rest: Optional[np.ndarray] = None
+    # where the image shows a tip held behind the needle (the latest observation refused for not moving
+    # with it, within the last lost_after_silence), m in W; None: none, or one was fused since
+    held_tip: Optional[np.ndarray] = None
+    # where the image showed the tip last (fused or held), within lost_after_silence, m in W, tissue at
+    # rest; None: not lately. The stuck-tip check reads it (control/supervisor.py)
+    seen_tip: Optional[np.ndarray] = None
 
     @property
     def sigma(self) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 from needle.types import AXES
 
 MODE_ORDER = ["IDLE", "HOMING", "APPROACH", "INSERT", "TARGET_REACHED", "RETRACT", "TRACKING_LOST", "SEARCH",
-              "FAULT", "QUICK_STOP"]
+              "STUCK_CHECK", "FAULT", "QUICK_STOP"]
 
 
 def write_report(recorder, metrics: dict, path: Path) -> None:

@@ -14,13 +14,10 @@ from dataclasses import dataclass
 
 from needle.config import validate
 from needle.control.calibration import NeedleCalibration
-from needle.control.config import ControlConfig
+from needle.control.config import STICK_SLIP_MARGIN, ControlConfig
 from needle.errors import ConfigError
 
 ENCODER_TIMEOUT_CYCLES = 3   # drive cycles an encoder sample may age before the safety layer faults
-# The run's slips may be larger than the few the calibration insertion saw (a 5 mm stroke holds two or
-# three): the budgets allow this multiple of the largest one measured.
-STICK_SLIP_MARGIN = 1.5
 
 # Control keys the runner fills from the bench and [insertion] while control_defaults = true, and
 # where each comes from: a scenario that sets one of them under [control] is refused (it would be
@@ -103,7 +100,9 @@ def control_config_for(scenario, bench: BenchKnowledge) -> ControlConfig:
 
 def stick_slip_budget(config: ControlConfig, calibration: NeedleCalibration) -> float | None:
     """The blind-advance budget and slip allowance a measured stick-slip asks for, m (None: nothing
-    measured, or no more than both configured values allow already). Friction holds the tip while the
+    measured, or no more than both configured values allow already). The run's slips may be larger
+    than the few the calibration insertion saw (a 5 mm stroke holds two or three): STICK_SLIP_MARGIN
+    times the largest one measured. Friction holds the tip while the
     stage goes on until the tissue gives: with a budget below the slip the needle stops on a tip that is
     only stuck, waits, and the tissue never gives (TIP_UNCONFIRMED). The cap keeps a real false lock
     (a tracker stuck on the shaft) from spending more than blind_advance_max."""

@@ -277,3 +277,22 @@ def test_a_tip_estimate_that_stays_put_while_the_needle_advances_stops_it_whatev
                                  TrackingStatus.TRACKING, confirmed_depth=depth)
         verdict = m.check_commands(k * DT, Mode.INSERT, commands(k * DT, needle=(depth, speed, 0.0)), estimate, DT)
         assert not verdict.faults, verdict.faults[0].message
+
+
+def test_a_stuck_tip_check_only_withdraws_the_needle_and_a_raised_budget_stops_at_its_cap():
+    m = monitor()
+    v = 1e-4
+    back = m.check_commands(DT, Mode.STUCK_CHECK, commands(DT, needle=(0.02 - v * DT / 2, -v, -v / DT)), tight(), DT)
+    assert not back.faults
+    m = monitor()
+    ahead = m.check_commands(DT, Mode.STUCK_CHECK, commands(DT, needle=(0.02 + v * DT / 2, v, v / DT)), tight(), DT)
+    assert [f.code for f in ahead.faults] == ["MOTION_NOT_ALLOWED"] and "only withdraws" in ahead.faults[0].message
+    m = monitor()
+    probe = m.check_commands(DT, Mode.STUCK_CHECK, commands(DT, probe_x=(v * DT / 2, v, v / DT)), tight(), DT)
+    assert [f.code for f in probe.faults] == ["MOTION_NOT_ALLOWED"]
+    # the budget a checked stuck tip raises: never past blind_advance_max, whatever is asked
+    sup = CFG.supervisor
+    step = sup.insertion_speed_range[1] * CFG.mpc.dt
+    m = monitor()
+    m.allow_blind_advance(10 * sup.blind_advance_max)
+    assert m._blind_allowance == pytest.approx(sup.blind_advance_max + step)

@@ -7,8 +7,8 @@ import pytest
 from needle.events import Fault
 
 from needle.control.config import ControlConfig, SupervisorConfig
-from needle.control.supervisor import (MOTION_MODES, TABLE, TRANSITIONS, Mode, StageState, Supervisor,
-                                       Trigger)
+from needle.control.supervisor import (MOTION_MODES, STUCK_SETTLE, TABLE, TRANSITIONS, Mode, StageState,
+                                       StuckCheck, Supervisor, Trigger)
 from needle.types import AXES, StateEstimate, TrackingStatus
 
 CFG = ControlConfig()
@@ -22,10 +22,12 @@ def stages(needle=0.0, probe=None, velocity=None, homed=True):
     return StageState(position, vel, homed)
 
 
-def estimate(t, tip, sigma=2e-4, status=TrackingStatus.TRACKING, confirmed_depth=1.0):
-    """`confirmed_depth`: the depth the last confirmed tip accounts for (default: far beyond any test depth)."""
+def estimate(t, tip, sigma=2e-4, status=TrackingStatus.TRACKING, confirmed_depth=1.0, held=None, seen=None):
+    """`confirmed_depth`: the depth the last confirmed tip accounts for (default: far beyond any test depth);
+    `held`, `seen`: where the image shows a tip held behind the needle, and the tip last."""
     return StateEstimate(t, np.asarray(tip, float), np.zeros(3), np.eye(3) * sigma ** 2, status,
-                         confirmed_depth=confirmed_depth)
+                         confirmed_depth=confirmed_depth, held_tip=None if held is None else np.asarray(held, float),
+                         seen_tip=None if seen is None else np.asarray(seen, float))
 
 
 def kinematic_tip(s):
@@ -45,6 +47,8 @@ def take(mode, trigger, config=CFG):
     cfg = config.supervisor
     rest = stages(needle=0.02)
     tip = estimate(t, kinematic_tip(0.02))
+    if mode is Mode.STUCK_CHECK:      # entered through STUCK_TIP, which starts the check
+        sup._check = StuckCheck(kinematic_tip(0.015), 1.5 * cfg.blind_advance, 0.015 - cfg.stuck_check_distance)
     if trigger in (Trigger.START, Trigger.RETRACT, Trigger.RESET):
         sup.request(trigger)
         sup.step(t, rest, tip)
@@ -67,6 +71,16 @@ def take(mode, trigger, config=CFG):
         sup.step(t, rest, tip)
     elif trigger is Trigger.SEARCH_TIMEOUT:
         sup.step(t + cfg.search_timeout + 0.01, rest, estimate(t, kinematic_tip(0.02), status=TrackingStatus.LOST))
+    elif trigger is Trigger.STUCK_TIP:
+        held = kinematic_tip(0.02 - 1.5 * cfg.blind_advance)
+        behind = estimate(t, held, status=TrackingStatus.LOST, confirmed_depth=0.02 - 1.5 * cfg.blind_advance,
+                          held=held, seen=held)
+        sup.step(t, rest, behind)
+        sup.step(t + STUCK_SETTLE + 0.01, rest, behind)
+    elif trigger is Trigger.STUCK_VERIFIED:
+        start = sup._check.start
+        back = start - np.asarray(config.needle.direction) * cfg.stuck_check_distance
+        sup.step(t, stages(needle=0.015), estimate(t, back, seen=back))
     elif trigger is Trigger.RETARGET:
         short = np.asarray(cfg.target) - np.asarray(config.needle.direction) * 2.0 * cfg.retarget_tolerance
         sup.step(t, rest, estimate(t, short))
@@ -182,7 +196,7 @@ def test_approach_waits_for_the_tip_to_be_seen():
 
 
 def test_motion_modes_are_the_documented_ones():
-    assert MOTION_MODES == {Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH}
+    assert MOTION_MODES == {Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH, Mode.STUCK_CHECK}
 
 
 def _sweep_amplitude(sup, start, end):
@@ -249,3 +263,79 @@ def test_a_search_ends_on_a_tracked_tip_only_with_a_quarter_of_the_budget_left(s
     seen = estimate(1.1, kinematic_tip(0.02), confirmed_depth=0.02 - spent * budget)
     sup.step(1.1, stages(needle=0.02), seen)
     assert (sup.mode is Mode.INSERT) is resumes
+
+
+def _held_tip_search(spent: float = 1.5, config=CFG):
+    """A supervisor searching with the needle at rest at 20 mm while the image shows the tip held where
+    a needle `spent` budgets shallower would have it (confirmed only that deep)."""
+    cfg = config.supervisor
+    sup = in_mode(Mode.SEARCH, 1.0, config)
+    held = kinematic_tip(0.02 - spent * cfg.blind_advance)
+    behind = estimate(1.0, held, status=TrackingStatus.LOST, confirmed_depth=0.02 - spent * cfg.blind_advance,
+                      held=held, seen=held)
+    return sup, held, behind
+
+
+def test_a_tip_held_behind_the_needle_is_checked_by_withdrawing_the_needle_alone():
+    cfg = CFG.supervisor
+    sup, held, behind = _held_tip_search()
+    sup.step(1.0, stages(needle=0.02), behind)
+    assert sup.mode is Mode.SEARCH            # a tip seen again after an occlusion settles first
+    intent = sup.step(1.0 + STUCK_SETTLE + 0.01, stages(needle=0.02), behind)
+    assert sup.mode is Mode.STUCK_CHECK
+    assert [e.code for e in sup.events if e.code == "STUCK_TIP_CHECK"]
+    deficit = 1.5 * cfg.blind_advance
+    assert intent.moving_axes == {"needle"}   # the probe stands still: a box fixed in the image stays put
+    assert intent.needle_speed_bounds == (-cfg.correction_speed, 0.0)
+    assert intent.needle_target_depth == pytest.approx(0.02 - deficit - cfg.stuck_check_distance)
+
+
+def test_a_held_tip_that_comes_back_with_the_needle_raises_the_budget_and_the_insertion_goes_on():
+    cfg = CFG.supervisor
+    sup, held, behind = _held_tip_search()
+    sup.step(1.0, stages(needle=0.02), behind)
+    sup.step(1.6, stages(needle=0.02), behind)
+    assert sup.mode is Mode.STUCK_CHECK
+    direction = np.asarray(CFG.needle.direction)
+    depth = 0.02 - 1.5 * cfg.blind_advance      # the compression is gone: the tip starts to come back
+    came_back = held - direction * 0.3 * cfg.stuck_check_distance
+    sup.step(3.0, stages(needle=depth, velocity={"needle": -cfg.correction_speed}), estimate(3.0, came_back, seen=came_back))
+    assert sup.mode is Mode.STUCK_CHECK         # not yet half the check distance
+    came_back = held - direction * 0.6 * cfg.stuck_check_distance
+    sup.step(3.5, stages(needle=depth - 0.4e-3, velocity={"needle": -cfg.correction_speed}),
+             estimate(3.5, came_back, seen=came_back))
+    assert sup.mode is Mode.SEARCH
+    assert sup.blind_advance == pytest.approx(min(1.5 * 1.5 * cfg.blind_advance, cfg.blind_advance_max))
+    verified = [e for e in sup.events if e.code == "STUCK_TIP_VERIFIED"]
+    assert verified and verified[0].data["blind_advance_m"] == sup.blind_advance
+    # the tip confirmed where the withdrawn needle has it: budget left, the insertion resumes
+    sup.step(4.0, stages(needle=depth - 0.5e-3), estimate(4.0, came_back, confirmed_depth=depth - 0.5e-3))
+    assert sup.mode is Mode.INSERT
+
+
+def test_a_held_tip_that_stays_put_while_the_needle_withdraws_is_not_the_needles():
+    cfg = CFG.supervisor
+    sup, held, behind = _held_tip_search()
+    sup.step(1.0, stages(needle=0.02), behind)
+    sup.step(1.6, stages(needle=0.02), behind)
+    bottom = 0.02 - 1.5 * cfg.blind_advance - cfg.stuck_check_distance
+    still = estimate(5.0, held, seen=held)
+    sup.step(5.0, stages(needle=bottom), still)
+    assert sup.mode is Mode.STUCK_CHECK and not sup._faults
+    sup.step(5.0 + STUCK_SETTLE + 0.01, stages(needle=bottom), still)
+    stops = [e for e in sup.events if e.code == "TIP_UNCONFIRMED"]
+    assert stops and "not the needle's tip" in stops[0].message
+    sup.step(5.6, stages(needle=bottom), still)
+    assert sup.mode is Mode.FAULT
+    assert sup.blind_advance == cfg.blind_advance
+
+
+@pytest.mark.parametrize("change", [{"stuck_check_distance": 0.0}, {"blind_advance": 3e-3}])
+def test_no_stuck_tip_check_when_off_or_with_the_budget_at_its_cap(change):
+    config = ControlConfig(supervisor=CFG.supervisor.model_copy(update=change))
+    sup, held, behind = _held_tip_search(config=config)
+    sup.step(1.0, stages(needle=0.02), behind)
+    sup.step(1.6, stages(needle=0.02), behind)
+    assert sup.mode is Mode.SEARCH
+    sup.step(1.0 + config.supervisor.search_timeout + 0.1, stages(needle=0.02), behind)
+    assert sup.mode is Mode.FAULT

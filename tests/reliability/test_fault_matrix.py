@@ -37,7 +37,8 @@ def test_fault_matrix_row(row, tmp_path):
     assert outcome.advance_after_rest <= 1e-6, outcome.advance_after_rest
     after = outcome.t >= outcome.detected_at
     assert outcome.final_motion[0] <= REST_SPEED * 0.1    # at rest (positions: a jammed axis' velocity is the sim's)
-    assert outcome.needle[-1] >= np.max(outcome.needle[after]) - 1e-4     # held where it stopped
+    # held where it stopped (or withdrawn by the designed reaction, no further)
+    assert outcome.needle[-1] >= np.max(outcome.needle[after]) - 1e-4 - row.withdrawal
     # the designed safe state
     assert metrics["final_mode"] in row.final_modes, metrics["mode_timeline"]
     if metrics["final_mode"] == "QUICK_STOP":

@@ -92,6 +92,7 @@ class Row:
     trust: bool = False       # a tracker that is confidently wrong: the needle's advance after the last
                               # truthful observation must stay within the blind-advance budget
     trust_slack: float = 1e-4  # m beyond the budget allowed for that (braking; see the fixed-point row)
+    withdrawal: float = 0.0   # m the designed reaction withdraws the needle after it stopped (a stuck-tip check)
 
 
 ROWS = (
@@ -153,13 +154,16 @@ ROWS = (
         detection="plausibility: behind the shortest cut the tip can have (ON_SHAFT) -> LOST -> TRACKING_LOST",
         reaction="needle brakes and holds, probe searches"),
     Row("tracker confidently wrong: stuck on a fixed point", "tracker_fixed_point",
-        ("OBSERVATION_IMPLAUSIBLE", "BLIND_ADVANCE", "MODE_CHANGE"), length=5.0, final_modes=HOLD_MODES, trust=True,
+        ("OBSERVATION_IMPLAUSIBLE", "BLIND_ADVANCE", "MODE_CHANGE"), length=8.0, duration=11.0, trust=True,
+        withdrawal=2.0e-3,        # the deficit (the 1 mm budget and the lag at the stop) and the check's 0.5 mm
         # the along-path offset is smoothed (weight 0.2 per observation), so the depth a fixed point
         # accounts for lags it by about four frames: 0.27 mm at 2 mm/s on top of the budget
         trust_slack=3e-4,
         detection="progress: the observations stop moving with the needle (NO_PROGRESS), blind-advance budget "
                   "(1 mm) -> TRACKING_LOST",
-        reaction="needle brakes and holds, probe searches; no re-acquisition on the fixed point"),
+        reaction="needle brakes and holds, the probe stops on the held point; the needle withdraws 1.95 mm under "
+                 "the held probe (STUCK_CHECK): the point does not come back with it -> TIP_UNCONFIRMED, "
+                 "fault -> quick stop"),
     Row("shaft-crossing false lock (out-of-plane, probe at its limit)", "tracker_shaft_crossing",
         ("TIP_UNREACHABLE", "TIP_UNCONFIRMED"), length=14.0,
         duration=16.0, template="false_lock", trust=True, extra="[control.supervisor]\nsearch_timeout = 1.5\n",
