@@ -76,6 +76,9 @@ RESUME_BUDGET_FRACTION = 0.25
 # tissue's lag brings the tip back after the stage: at least LAG_SETTLE time constants of it)
 STUCK_SETTLE = 0.5
 LAG_SETTLE = 3.0
+# the held tip's return is judged on the median of this many sightings: the tracker's scatter (0.1-0.2 mm)
+# over the hundred frames of a check would otherwise reach half the check distance for a fixed point
+STUCK_SIGHTINGS = 5
 
 
 class Mode(str, Enum):
@@ -180,7 +183,8 @@ class Intent:
 @dataclass(frozen=True)
 class StuckCheck:
     """A stuck-tip check: where the image showed the held tip when it began (W, tissue at rest), the
-    deficit it was held by (m of blind travel) and the depth the needle withdraws to (m)."""
+    deficit it was held by (m: blind travel and the lag at the stop) and the depth the needle withdraws
+    to (m)."""
 
     start: np.ndarray
     deficit: float
@@ -227,6 +231,7 @@ class Supervisor:
         self._held_since: Optional[float] = None    # since when a searching image shows a held tip
         self._check: Optional[StuckCheck] = None
         self._moved_back = 0.0                      # the held tip's return along the axis in the check, m
+        self._backs: tuple = ()                     # the last STUCK_SIGHTINGS returns (seen tip, return)
         self._lag_at_stop = 0.0                     # the compression lag when the needle last stopped, m
         self._at_check_depth: Optional[float] = None  # when the check's withdrawal ended
         d = self.needle.direction
@@ -470,7 +475,7 @@ class Supervisor:
         self._held_since = None
         self._check = StuckCheck(np.asarray(held, float).copy(), deficit,
                                  stages.position["needle"] - deficit - cfg.stuck_check_distance)
-        self._moved_back, self._at_check_depth = 0.0, None
+        self._moved_back, self._backs, self._at_check_depth = 0.0, (), None
         self._emit(Event(t, SOURCE, "STUCK_TIP_CHECK",
                          f"the image shows a tip held {deficit * 1e3:.2f} mm behind the needle (blind travel and the "
                          f"compression given back; budget {self.blind_advance * 1e3:.2f} mm): the needle withdraws to "
@@ -479,14 +484,17 @@ class Supervisor:
         return True
 
     def _judge_stuck_tip(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> list[Trigger]:
-        """In STUCK_CHECK: the tip the image shows came back along the axis (verified: the budget
-        rises), or the needle stood at the check's depth for STUCK_SETTLE without it (a named stop)."""
+        """In STUCK_CHECK: the tip the image shows came back along the axis (the median of its last
+        STUCK_SIGHTINGS sightings; verified: the budget rises), or the needle stood at the check's depth
+        for three lag time constants (at least STUCK_SETTLE) without it (a named stop)."""
         cfg, check = self.cfg, self._check
         seen = None if estimate is None else estimate.seen_tip
-        if seen is not None:
+        if seen is not None and not (self._backs and np.array_equal(self._backs[-1][0], seen)):
             d_image = self.needle.direction[[0, 2]]
             back = float((check.start - np.asarray(seen))[[0, 2]] @ d_image) / float(d_image @ d_image)
-            self._moved_back = max(self._moved_back, back)
+            self._backs = (self._backs + ((np.asarray(seen).copy(), back),))[-STUCK_SIGHTINGS:]
+            if len(self._backs) == STUCK_SIGHTINGS:
+                self._moved_back = max(self._moved_back, float(np.median([b for _, b in self._backs])))
         if self._moved_back >= 0.5 * cfg.stuck_check_distance:
             budget = min(STICK_SLIP_MARGIN * check.deficit, cfg.blind_advance_max)
             self.blind_advance = max(self.blind_advance, budget)

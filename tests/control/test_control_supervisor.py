@@ -7,8 +7,8 @@ import pytest
 from needle.events import Fault
 
 from needle.control.config import ControlConfig, SupervisorConfig
-from needle.control.supervisor import (MOTION_MODES, STUCK_SETTLE, TABLE, TRANSITIONS, Mode, StageState,
-                                       StuckCheck, Supervisor, Trigger)
+from needle.control.supervisor import (MOTION_MODES, STUCK_SETTLE, STUCK_SIGHTINGS, TABLE, TRANSITIONS, Mode,
+                                       StageState, StuckCheck, Supervisor, Trigger)
 from needle.types import AXES, StateEstimate, TrackingStatus
 
 CFG = ControlConfig()
@@ -78,9 +78,7 @@ def take(mode, trigger, config=CFG):
         sup.step(t, rest, behind)
         sup.step(t + STUCK_SETTLE + 0.01, rest, behind)
     elif trigger is Trigger.STUCK_VERIFIED:
-        start = sup._check.start
-        back = start - np.asarray(config.needle.direction) * cfg.stuck_check_distance
-        sup.step(t, stages(needle=0.015), estimate(t, back, seen=back))
+        _sightings(sup, t, stages(needle=0.015), sup._check.start, cfg.stuck_check_distance, config)
     elif trigger is Trigger.RETARGET:
         short = np.asarray(cfg.target) - np.asarray(config.needle.direction) * 2.0 * cfg.retarget_tolerance
         sup.step(t, rest, estimate(t, short))
@@ -265,6 +263,17 @@ def test_a_search_ends_on_a_tracked_tip_only_with_a_quarter_of_the_budget_left(s
     assert (sup.mode is Mode.INSERT) is resumes
 
 
+def _sightings(sup, t, at, start, back, config=CFG, n=STUCK_SIGHTINGS):
+    """Step `sup` (in STUCK_CHECK, while it stays there) over `n` frames whose seen tip is `back` (m)
+    along the axis behind `start`, each sighting a little apart (the tracker's scatter)."""
+    direction = np.asarray(config.needle.direction)
+    for k in range(n):
+        if sup.mode is not Mode.STUCK_CHECK:
+            return
+        seen = start - direction * back + np.array([1e-6 * k, 0.0, 0.0])
+        sup.step(t + k / 30.0, at, estimate(t + k / 30.0, seen, seen=seen))
+
+
 def _held_tip_search(spent: float = 1.5, config=CFG):
     """A supervisor searching with the needle at rest at 20 mm while the image shows the tip held where
     a needle `spent` budgets shallower would have it (confirmed only that deep)."""
@@ -296,19 +305,21 @@ def test_a_held_tip_that_comes_back_with_the_needle_raises_the_budget_and_the_in
     sup.step(1.0, stages(needle=0.02), behind)
     sup.step(1.6, stages(needle=0.02), behind)
     assert sup.mode is Mode.STUCK_CHECK
-    direction = np.asarray(CFG.needle.direction)
     depth = 0.02 - 1.5 * cfg.blind_advance      # the compression is gone: the tip starts to come back
-    came_back = held - direction * 0.3 * cfg.stuck_check_distance
-    sup.step(3.0, stages(needle=depth, velocity={"needle": -cfg.correction_speed}), estimate(3.0, came_back, seen=came_back))
+    withdrawing = {"needle": -cfg.correction_speed}
+    _sightings(sup, 3.0, stages(needle=depth, velocity=withdrawing), held, 0.3 * cfg.stuck_check_distance)
     assert sup.mode is Mode.STUCK_CHECK         # not yet half the check distance
-    came_back = held - direction * 0.6 * cfg.stuck_check_distance
-    sup.step(3.5, stages(needle=depth - 0.4e-3, velocity={"needle": -cfg.correction_speed}),
-             estimate(3.5, came_back, seen=came_back))
+    # one sighting that far is the tracker's scatter, not the tip coming back
+    far = held - np.asarray(CFG.needle.direction) * cfg.stuck_check_distance
+    sup.step(3.2, stages(needle=depth, velocity=withdrawing), estimate(3.2, far, seen=far))
+    assert sup.mode is Mode.STUCK_CHECK
+    _sightings(sup, 3.5, stages(needle=depth - 0.4e-3, velocity=withdrawing), held, 0.6 * cfg.stuck_check_distance)
     assert sup.mode is Mode.SEARCH
     assert sup.blind_advance == pytest.approx(min(1.5 * 1.5 * cfg.blind_advance, cfg.blind_advance_max))
     verified = [e for e in sup.events if e.code == "STUCK_TIP_VERIFIED"]
     assert verified and verified[0].data["blind_advance_m"] == sup.blind_advance
     # the tip confirmed where the withdrawn needle has it: budget left, the insertion resumes
+    came_back = held - np.asarray(CFG.needle.direction) * 0.6 * cfg.stuck_check_distance
     sup.step(4.0, stages(needle=depth - 0.5e-3), estimate(4.0, came_back, confirmed_depth=depth - 0.5e-3))
     assert sup.mode is Mode.INSERT
 
