@@ -22,16 +22,17 @@ Stuck tip: friction can hold the tip while the stage goes on until the tissue gi
 budget (the calibration insertion saw only a few slips), and a needle that stops on it waits for a
 slip that never comes. A false lock (the tracker on a fixed feature) looks the same from the image:
 a tip that stays put while the needle advances. So the supervisor asks the tissue: with the image
-showing a held tip for STUCK_SETTLE while searching, it withdraws the needle (only the needle, and
-only back: the safety layer holds it to that) by the deficit (the blind travel and the compression
-lag at the stop, which the held tip's deficit takes up while the needle stands) plus
-`stuck_check_distance`. A tip held
-by friction comes back with the needle once the compression is gone; a fixed feature does not move,
-nor does a box fixed in the image, since the probe stands still. A tip that moved back by half the
-check distance (along the axis, as the image shows it) is the needle's: the budget rises to
-STICK_SLIP_MARGIN times the deficit (at most `blind_advance_max`; the estimator and the safety layer
-take the same budget from the control loop) and the search goes on, ending as any other on a
-confirmed tip with budget left. One that did not is a named stop, TIP_UNCONFIRMED.
+showing a tip held behind the needle for STUCK_SETTLE while searching, by no more than
+`blind_advance_max` (the most friction is taken to hold, whatever the tissue), it withdraws the needle
+(only back: the safety layer holds it to that) by up to `blind_advance_max` plus
+`stuck_check_distance`, the probe brought to rest and held. A tip held by friction comes back with
+the needle once the compression is gone; a fixed feature does not move, nor does a box fixed in the
+image while the probe stands still (the return is measured only then). A tip that came back by half
+the check distance (along the axis, as the image shows it) is the needle's: the budget rises to
+STICK_SLIP_MARGIN times the deficit friction held (how far the needle withdrew before it came back;
+at most `blind_advance_max`; the estimator and the safety layer take the same budget from the
+control loop) and the search goes on, ending as any other on a confirmed tip with budget left. One
+that did not is a named stop, TIP_UNCONFIRMED.
 
 Elevation: while inserting, the probe leads the tip by the elevation drift the estimator has seen
 (per metre of insertion) and dithers a little in elevation, so the tip's echo samples both flanks of
@@ -79,6 +80,9 @@ LAG_SETTLE = 3.0
 # the held tip's return is judged on the median of this many sightings: the tracker's scatter (0.1-0.2 mm)
 # over the hundred frames of a check would otherwise reach half the check distance for a fixed point
 STUCK_SIGHTINGS = 5
+# m along the axis between two successive sightings that is no tip moving but the tracker on something
+# else (an occluded tip's stand-in, then the tip again): the return is measured afresh from there
+STUCK_JUMP = 0.5e-3
 
 
 class Mode(str, Enum):
@@ -116,14 +120,14 @@ class Trigger(str, Enum):
 
 # Modes in which stages may be commanded to move (the safety layer enforces the same list).
 MOTION_MODES = frozenset({Mode.APPROACH, Mode.INSERT, Mode.RETRACT, Mode.SEARCH, Mode.STUCK_CHECK})
-# Which axes may move in each motion mode (the needle never moves in SEARCH; in STUCK_CHECK only the
-# needle, and only back).
+# Which axes may move in each motion mode (the needle never moves in SEARCH; in STUCK_CHECK the needle
+# only back, and the probe to come to rest, where it holds).
 MOVING_AXES = {
     Mode.APPROACH: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
     Mode.INSERT: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
     Mode.RETRACT: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
     Mode.SEARCH: frozenset({"probe_x", "probe_y", "probe_z"}),
-    Mode.STUCK_CHECK: frozenset({"needle"}),
+    Mode.STUCK_CHECK: frozenset({"needle", "probe_x", "probe_y", "probe_z"}),
 }
 
 _FAULTABLE = [m for m in Mode if m not in (Mode.FAULT, Mode.QUICK_STOP)]
@@ -177,17 +181,16 @@ class Intent:
     probe_offsets: np.ndarray
     target: np.ndarray
     needle_may_advance: bool
-    probe_holds: bool = False   # the probe stands where it is (a held tip in view, STUCK_CHECK)
+    probe_holds: bool = False   # the probe comes to rest where it is and holds (STUCK_CHECK)
 
 
 @dataclass(frozen=True)
 class StuckCheck:
-    """A stuck-tip check: where the image showed the held tip when it began (W, tissue at rest), the
-    deficit it was held by (m: blind travel and the lag at the stop) and the depth the needle withdraws
-    to (m)."""
+    """A stuck-tip check: the deficit the tip was estimated to be held by (m: blind travel and the lag
+    at the stop), the needle's depth when it began and the depth it withdraws to at most (m)."""
 
-    start: np.ndarray
     deficit: float
+    from_depth: float
     depth: float
 
 
@@ -230,8 +233,8 @@ class Supervisor:
         self.blind_advance = self.cfg.blind_advance
         self._held_since: Optional[float] = None    # since when a searching image shows a held tip
         self._check: Optional[StuckCheck] = None
+        self._sightings: tuple = ()   # (seen tip, its position along the axis, m) since the check's last restart
         self._moved_back = 0.0                      # the held tip's return along the axis in the check, m
-        self._backs: tuple = ()                     # the last STUCK_SIGHTINGS returns (seen tip, return)
         self._lag_at_stop = 0.0                     # the compression lag when the needle last stopped, m
         self._at_check_depth: Optional[float] = None  # when the check's withdrawal ended
         d = self.needle.direction
@@ -278,7 +281,6 @@ class Supervisor:
             self._lag_at_stop = self.lag
         if new is Mode.INSERT:
             self._lost_since = None
-            self._held_since = None
         if new is Mode.SEARCH:
             self._search_side = -1.0 if self._drift < 0.0 else 1.0
             half_slice = self.config.probe.slice_thickness / 2.0
@@ -454,65 +456,77 @@ class Supervisor:
             self._blind_since, self._blind_logged = None, False
 
     def _stuck_tip(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> bool:
-        """Searching: has the image shown a tip held behind the needle, past the budget, for
-        STUCK_SETTLE? Then the check starts (it sets self._check)."""
+        """Searching: has the image shown a tip held behind the needle, past the budget but by no more
+        than blind_advance_max, for STUCK_SETTLE? Then the check starts (it sets self._check)."""
         cfg = self.cfg
         held = None if estimate is None else estimate.held_tip
+        # held at rest, the tip's deficit grew by the compression the tissue gave back
+        deficit = None if held is None else self.blind_travel(stages, estimate) + self._lag_at_stop
         if (held is None or cfg.stuck_check_distance <= 0.0 or not self._axis_in_image
-                or self.blind_advance >= cfg.blind_advance_max
+                or self.blind_advance >= cfg.blind_advance_max or deficit > cfg.blind_advance_max
                 or abs(stages.velocity["needle"]) > cfg.stopped_speed
                 or self._budget_left(self.blind_travel(stages, estimate))):
             self._held_since = None
             return False
         if self._held_since is None:
-            self._held_since = t     # the sweep stops: the tip is in view (SEARCH's intent holds the probe)
-        if t - self._held_since < STUCK_SETTLE or not stages.at_rest(cfg.stopped_speed, PROBE_AXES):
+            self._held_since = t
+        if t - self._held_since < STUCK_SETTLE:
             return False
-        # held at rest, the tip's deficit grew by the compression the tissue gave back: the needle
-        # withdraws past both before the tip can come back (a development run came back 0.15 mm of a
-        # withdrawal that covered the blind travel only)
-        deficit = self.blind_travel(stages, estimate) + self._lag_at_stop
         self._held_since = None
-        self._check = StuckCheck(np.asarray(held, float).copy(), deficit,
-                                 stages.position["needle"] - deficit - cfg.stuck_check_distance)
-        self._moved_back, self._backs, self._at_check_depth = 0.0, (), None
+        s = stages.position["needle"]
+        # the withdrawal covers the most friction may hold (the estimate of the deficit misses the axial
+        # loss: a development run's tip came back 0.17 mm of a withdrawal made to the estimate) and the
+        # check distance; it ends as soon as the tip has come back
+        self._check = StuckCheck(deficit, s, s - cfg.blind_advance_max - cfg.stuck_check_distance)
+        self._sightings, self._moved_back, self._at_check_depth = (), 0.0, None
         self._emit(Event(t, SOURCE, "STUCK_TIP_CHECK",
                          f"the image shows a tip held {deficit * 1e3:.2f} mm behind the needle (blind travel and the "
-                         f"compression given back; budget {self.blind_advance * 1e3:.2f} mm): the needle withdraws to "
-                         f"{self._check.depth * 1e3:.2f} mm with the probe held, to see whether the tip comes back with it",
-                         Severity.WARNING, {"deficit_m": deficit, "check_depth_m": self._check.depth}))
+                         f"compression given back; budget {self.blind_advance * 1e3:.2f} mm): the needle withdraws, up "
+                         f"to {self._check.depth * 1e3:.2f} mm, under the probe held still, to see whether the tip comes "
+                         "back with it", Severity.WARNING, {"deficit_m": deficit, "check_depth_m": self._check.depth}))
         return True
 
     def _judge_stuck_tip(self, t: float, stages: StageState, estimate: Optional[StateEstimate]) -> list[Trigger]:
         """In STUCK_CHECK: the tip the image shows came back along the axis (the median of its last
-        STUCK_SIGHTINGS sightings; verified: the budget rises), or the needle stood at the check's depth
-        for three lag time constants (at least STUCK_SETTLE) without it (a named stop)."""
+        STUCK_SIGHTINGS sightings against that of its first, all with the probe at rest and none a
+        jump of STUCK_JUMP from the one before; verified: the budget rises), or the needle stood at the
+        check's depth for three lag time constants (at least STUCK_SETTLE) without it (a named stop)."""
         cfg, check = self.cfg, self._check
         seen = None if estimate is None else estimate.seen_tip
-        if seen is not None and not (self._backs and np.array_equal(self._backs[-1][0], seen)):
-            d_image = self.needle.direction[[0, 2]]
-            back = float((check.start - np.asarray(seen))[[0, 2]] @ d_image) / float(d_image @ d_image)
-            self._backs = (self._backs + ((np.asarray(seen).copy(), back),))[-STUCK_SIGHTINGS:]
-            if len(self._backs) == STUCK_SIGHTINGS:
-                self._moved_back = max(self._moved_back, float(np.median([b for _, b in self._backs])))
-        if self._moved_back >= 0.5 * cfg.stuck_check_distance:
-            budget = min(STICK_SLIP_MARGIN * check.deficit, cfg.blind_advance_max)
-            self.blind_advance = max(self.blind_advance, budget)
-            self._emit(Event(t, SOURCE, "STUCK_TIP_VERIFIED",
-                             f"the held tip came back {self._moved_back * 1e3:.2f} mm with the needle: friction held "
-                             f"it; the blind-advance budget is now {self.blind_advance * 1e3:.2f} mm", Severity.INFO,
-                             {"moved_back_m": self._moved_back, "blind_advance_m": self.blind_advance}))
-            return [Trigger.STUCK_VERIFIED]
         s = stages.position["needle"]
+        if not stages.at_rest(cfg.stopped_speed, PROBE_AXES):
+            self._sightings = ()   # a probe that moves carries a box fixed in the image along: no evidence
+        elif seen is not None and not (self._sightings and np.array_equal(self._sightings[-1][0], seen)):
+            d_image = self.needle.direction[[0, 2]]
+            along = float(np.asarray(seen)[[0, 2]] @ d_image) / float(d_image @ d_image)
+            if self._sightings and abs(along - self._sightings[-1][1]) > STUCK_JUMP:
+                self._sightings = ()
+            self._sightings += ((np.asarray(seen, float).copy(), along),)
+            if len(self._sightings) >= 2 * STUCK_SIGHTINGS:
+                # from where the tip stood when the probe had stopped (or the tracker came back to it)
+                first = np.median([a for _, a in self._sightings[:STUCK_SIGHTINGS]])
+                last = np.median([a for _, a in self._sightings[-STUCK_SIGHTINGS:]])
+                self._moved_back = max(self._moved_back, float(first - last))
+        if self._moved_back >= 0.5 * cfg.stuck_check_distance:
+            # the deficit friction held: how far the needle withdrew before the tip came back (or the
+            # estimate, if larger)
+            held = max(check.deficit, check.from_depth - s - 0.5 * cfg.stuck_check_distance)
+            self.blind_advance = max(self.blind_advance, min(STICK_SLIP_MARGIN * held, cfg.blind_advance_max))
+            self._emit(Event(t, SOURCE, "STUCK_TIP_VERIFIED",
+                             f"the held tip came back {self._moved_back * 1e3:.2f} mm with the needle, withdrawn "
+                             f"{(check.from_depth - s) * 1e3:.2f} mm: friction held it by about {held * 1e3:.2f} mm; the "
+                             f"blind-advance budget is now {self.blind_advance * 1e3:.2f} mm", Severity.INFO,
+                             {"moved_back_m": self._moved_back, "held_m": held, "blind_advance_m": self.blind_advance}))
+            return [Trigger.STUCK_VERIFIED]
         if s <= check.depth + cfg.approach_tolerance and abs(stages.velocity["needle"]) <= cfg.stopped_speed:
             self._at_check_depth = t if self._at_check_depth is None else self._at_check_depth
         settle = max(STUCK_SETTLE, LAG_SETTLE * self.config.needle.axial_lag_time)
         if ((self._at_check_depth is not None and t - self._at_check_depth >= settle)
                 or t - self._entered > cfg.search_timeout):
             self._named_stop(t, "TIP_UNCONFIRMED", f"the tip the image shows came back only "
-                             f"{self._moved_back * 1e3:.2f} mm with a {(check.deficit + cfg.stuck_check_distance) * 1e3:.2f} mm "
-                             f"withdrawal of the needle (at least {0.5 * cfg.stuck_check_distance * 1e3:.2f} mm for a tip "
-                             "held by friction): it is not the needle's tip; the needle does not advance again", stages)
+                             f"{self._moved_back * 1e3:.2f} mm with a {(check.from_depth - s) * 1e3:.2f} mm withdrawal of "
+                             f"the needle (at least {0.5 * cfg.stuck_check_distance * 1e3:.2f} mm for a tip held by "
+                             "friction): it is not the needle's tip; the needle does not advance again", stages)
         return []
 
     def _probe_at_limit(self, stages: StageState) -> str:
@@ -579,11 +593,10 @@ class Supervisor:
             target_depth, bounds = 0.0, (-cfg.retract_speed, 0.0)
         elif mode is Mode.STUCK_CHECK and self._check is not None:
             target_depth, bounds = self._check.depth, (-cfg.correction_speed, 0.0)
-        elif mode is Mode.SEARCH and self._held_since is None:
+        elif mode is Mode.SEARCH:
             offsets = self.search_offsets(t - self._entered + dt * np.arange(1, horizon + 1))
         return Intent(mode, MOVING_AXES.get(mode, frozenset()), float(target_depth), bounds, offsets,
-                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK
-                      or (mode is Mode.SEARCH and self._held_since is not None))
+                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK)
 
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
         """Sweep around the predicted tip: elevation back and forth (first to the side the drift points

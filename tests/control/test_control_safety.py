@@ -280,6 +280,7 @@ def test_a_tip_estimate_that_stays_put_while_the_needle_advances_stops_it_whatev
 
 
 def test_a_stuck_tip_check_only_withdraws_the_needle_and_a_raised_budget_stops_at_its_cap():
+    # (the probe may come to rest and hold: the supervisor judges the check only with it at rest)
     m = monitor()
     v = 1e-4
     back = m.check_commands(DT, Mode.STUCK_CHECK, commands(DT, needle=(0.02 - v * DT / 2, -v, -v / DT)), tight(), DT)
@@ -287,9 +288,6 @@ def test_a_stuck_tip_check_only_withdraws_the_needle_and_a_raised_budget_stops_a
     m = monitor()
     ahead = m.check_commands(DT, Mode.STUCK_CHECK, commands(DT, needle=(0.02 + v * DT / 2, v, v / DT)), tight(), DT)
     assert [f.code for f in ahead.faults] == ["MOTION_NOT_ALLOWED"] and "only withdraws" in ahead.faults[0].message
-    m = monitor()
-    probe = m.check_commands(DT, Mode.STUCK_CHECK, commands(DT, probe_x=(v * DT / 2, v, v / DT)), tight(), DT)
-    assert [f.code for f in probe.faults] == ["MOTION_NOT_ALLOWED"]
     # the budget a checked stuck tip raises: never past blind_advance_max, whatever is asked
     sup = CFG.supervisor
     step = sup.insertion_speed_range[1] * CFG.mpc.dt

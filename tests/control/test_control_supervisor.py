@@ -48,7 +48,8 @@ def take(mode, trigger, config=CFG):
     rest = stages(needle=0.02)
     tip = estimate(t, kinematic_tip(0.02))
     if mode is Mode.STUCK_CHECK:      # entered through STUCK_TIP, which starts the check
-        sup._check = StuckCheck(kinematic_tip(0.015), 1.5 * cfg.blind_advance, 0.015 - cfg.stuck_check_distance)
+        sup._check = StuckCheck(1.5 * cfg.blind_advance, 0.015, 0.015 - cfg.blind_advance_max - cfg.stuck_check_distance)
+
     if trigger in (Trigger.START, Trigger.RETRACT, Trigger.RESET):
         sup.request(trigger)
         sup.step(t, rest, tip)
@@ -78,7 +79,9 @@ def take(mode, trigger, config=CFG):
         sup.step(t, rest, behind)
         sup.step(t + STUCK_SETTLE + 0.01, rest, behind)
     elif trigger is Trigger.STUCK_VERIFIED:
-        _sightings(sup, t, stages(needle=0.015), sup._check.start, cfg.stuck_check_distance, config)
+        start, at = kinematic_tip(0.015), stages(needle=0.015)
+        _sightings(sup, t, at, start, 0.0, config=config)
+        _sightings(sup, t + 0.2, at, start, 0.0, cfg.stuck_check_distance, config=config, n=2 * STUCK_SIGHTINGS)
     elif trigger is Trigger.RETARGET:
         short = np.asarray(cfg.target) - np.asarray(config.needle.direction) * 2.0 * cfg.retarget_tolerance
         sup.step(t, rest, estimate(t, short))
@@ -263,14 +266,15 @@ def test_a_search_ends_on_a_tracked_tip_only_with_a_quarter_of_the_budget_left(s
     assert (sup.mode is Mode.INSERT) is resumes
 
 
-def _sightings(sup, t, at, start, back, config=CFG, n=STUCK_SIGHTINGS):
-    """Step `sup` (in STUCK_CHECK, while it stays there) over `n` frames whose seen tip is `back` (m)
-    along the axis behind `start`, each sighting a little apart (the tracker's scatter)."""
+def _sightings(sup, t, at, start, back, to=None, config=CFG, n=STUCK_SIGHTINGS):
+    """Step `sup` (in STUCK_CHECK, while it stays there) over `n` frames whose seen tip goes from `back`
+    to `to` (m; default: stays) along the axis behind `start`, each sighting a little apart."""
     direction = np.asarray(config.needle.direction)
+    to = back if to is None else to
     for k in range(n):
         if sup.mode is not Mode.STUCK_CHECK:
             return
-        seen = start - direction * back + np.array([1e-6 * k, 0.0, 0.0])
+        seen = start - direction * (back + (to - back) * k / max(n - 1, 1)) + np.array([1e-6 * k, 0.0, 0.0])
         sup.step(t + k / 30.0, at, estimate(t + k / 30.0, seen, seen=seen))
 
 
@@ -285,7 +289,7 @@ def _held_tip_search(spent: float = 1.5, config=CFG):
     return sup, held, behind
 
 
-def test_a_tip_held_behind_the_needle_is_checked_by_withdrawing_the_needle_alone():
+def test_a_tip_held_behind_the_needle_is_checked_by_withdrawing_the_needle_under_a_held_probe():
     cfg = CFG.supervisor
     sup, held, behind = _held_tip_search()
     sup.step(1.0, stages(needle=0.02), behind)
@@ -293,10 +297,10 @@ def test_a_tip_held_behind_the_needle_is_checked_by_withdrawing_the_needle_alone
     intent = sup.step(1.0 + STUCK_SETTLE + 0.01, stages(needle=0.02), behind)
     assert sup.mode is Mode.STUCK_CHECK
     assert [e.code for e in sup.events if e.code == "STUCK_TIP_CHECK"]
-    deficit = 1.5 * cfg.blind_advance
-    assert intent.moving_axes == {"needle"}   # the probe stands still: a box fixed in the image stays put
+    assert intent.probe_holds                 # the probe stands still: a box fixed in the image stays put
     assert intent.needle_speed_bounds == (-cfg.correction_speed, 0.0)
-    assert intent.needle_target_depth == pytest.approx(0.02 - deficit - cfg.stuck_check_distance)
+    # back by up to the most friction may hold and the check distance (it ends once the tip comes back)
+    assert intent.needle_target_depth == pytest.approx(0.02 - cfg.blind_advance_max - cfg.stuck_check_distance)
 
 
 def test_a_held_tip_that_comes_back_with_the_needle_raises_the_budget_and_the_insertion_goes_on():
@@ -307,19 +311,29 @@ def test_a_held_tip_that_comes_back_with_the_needle_raises_the_budget_and_the_in
     assert sup.mode is Mode.STUCK_CHECK
     depth = 0.02 - 1.5 * cfg.blind_advance      # the compression is gone: the tip starts to come back
     withdrawing = {"needle": -cfg.correction_speed}
-    _sightings(sup, 3.0, stages(needle=depth, velocity=withdrawing), held, 0.3 * cfg.stuck_check_distance)
-    assert sup.mode is Mode.STUCK_CHECK         # not yet half the check distance
-    # one sighting that far is the tracker's scatter, not the tip coming back
-    far = held - np.asarray(CFG.needle.direction) * cfg.stuck_check_distance
-    sup.step(3.2, stages(needle=depth, velocity=withdrawing), estimate(3.2, far, seen=far))
+    c = cfg.stuck_check_distance
+    _sightings(sup, 2.0, stages(needle=0.0195, velocity=withdrawing), held, 0.0)          # where it stood
+    # while the probe moves, nothing counts (a box fixed in the image would move with it)
+    moving = stages(needle=0.019, velocity=dict(withdrawing, probe_x=1e-3))
+    _sightings(sup, 2.3, moving, held, 0.0, c, n=3 * STUCK_SIGHTINGS)
     assert sup.mode is Mode.STUCK_CHECK
-    _sightings(sup, 3.5, stages(needle=depth - 0.4e-3, velocity=withdrawing), held, 0.6 * cfg.stuck_check_distance)
+    # nor does a jump onto something else: the return counts afresh from there
+    _sightings(sup, 2.8, stages(needle=0.019, velocity=withdrawing), held, 0.0)
+    _sightings(sup, 3.0, stages(needle=0.019, velocity=withdrawing), held, 2 * c)
+    assert sup.mode is Mode.STUCK_CHECK
+    _sightings(sup, 3.2, stages(needle=depth, velocity=withdrawing), held, 0.0)
+    _sightings(sup, 3.4, stages(needle=depth, velocity=withdrawing), held, 0.0, 0.3 * c)
+    assert sup.mode is Mode.STUCK_CHECK         # not yet half the check distance
+    _sightings(sup, 3.6, stages(needle=depth - 0.4e-3, velocity=withdrawing), held, 0.3 * c, 0.7 * c,
+               n=2 * STUCK_SIGHTINGS)
     assert sup.mode is Mode.SEARCH
-    assert sup.blind_advance == pytest.approx(min(1.5 * 1.5 * cfg.blind_advance, cfg.blind_advance_max))
+    # friction held it by what the needle withdrew before it came back half the check distance
+    held_by = 0.02 - (depth - 0.4e-3) - 0.5 * cfg.stuck_check_distance
+    assert sup.blind_advance == pytest.approx(min(1.5 * held_by, cfg.blind_advance_max))
     verified = [e for e in sup.events if e.code == "STUCK_TIP_VERIFIED"]
     assert verified and verified[0].data["blind_advance_m"] == sup.blind_advance
     # the tip confirmed where the withdrawn needle has it: budget left, the insertion resumes
-    came_back = held - np.asarray(CFG.needle.direction) * 0.6 * cfg.stuck_check_distance
+    came_back = held - np.asarray(CFG.needle.direction) * 0.7 * c
     sup.step(4.0, stages(needle=depth - 0.5e-3), estimate(4.0, came_back, confirmed_depth=depth - 0.5e-3))
     assert sup.mode is Mode.INSERT
 
@@ -329,9 +343,9 @@ def test_a_held_tip_that_stays_put_while_the_needle_withdraws_is_not_the_needles
     sup, held, behind = _held_tip_search()
     sup.step(1.0, stages(needle=0.02), behind)
     sup.step(1.6, stages(needle=0.02), behind)
-    bottom = 0.02 - 1.5 * cfg.blind_advance - cfg.stuck_check_distance
+    bottom = 0.02 - cfg.blind_advance_max - cfg.stuck_check_distance
     still = estimate(5.0, held, seen=held)
-    sup.step(5.0, stages(needle=bottom), still)
+    _sightings(sup, 4.5, stages(needle=bottom), held, 0.0, n=2 * STUCK_SIGHTINGS)
     assert sup.mode is Mode.STUCK_CHECK and not sup._faults
     sup.step(5.0 + STUCK_SETTLE + 0.01, stages(needle=bottom), still)
     stops = [e for e in sup.events if e.code == "TIP_UNCONFIRMED"]
@@ -350,3 +364,13 @@ def test_no_stuck_tip_check_when_off_or_with_the_budget_at_its_cap(change):
     assert sup.mode is Mode.SEARCH
     sup.step(1.0 + config.supervisor.search_timeout + 0.1, stages(needle=0.02), behind)
     assert sup.mode is Mode.FAULT
+
+
+def test_a_tip_held_further_than_friction_can_hold_it_is_not_checked():
+    # a deficit beyond blind_advance_max is a false lock whatever the tissue: no withdrawal, the search
+    # times out as before
+    cfg = CFG.supervisor
+    sup, held, behind = _held_tip_search(spent=1.1 * cfg.blind_advance_max / cfg.blind_advance)
+    sup.step(1.0, stages(needle=0.02), behind)
+    sup.step(1.6, stages(needle=0.02), behind)
+    assert sup.mode is Mode.SEARCH

@@ -154,14 +154,14 @@ ROWS = (
         detection="plausibility: behind the shortest cut the tip can have (ON_SHAFT) -> LOST -> TRACKING_LOST",
         reaction="needle brakes and holds, probe searches"),
     Row("tracker confidently wrong: stuck on a fixed point", "tracker_fixed_point",
-        ("OBSERVATION_IMPLAUSIBLE", "BLIND_ADVANCE", "MODE_CHANGE"), length=8.0, duration=11.0, trust=True,
-        withdrawal=2.0e-3,        # the deficit (the 1 mm budget and the lag at the stop) and the check's 0.5 mm
+        ("OBSERVATION_IMPLAUSIBLE", "BLIND_ADVANCE", "MODE_CHANGE"), length=11.0, duration=15.0, trust=True,
+        withdrawal=3.5e-3,        # up to the most friction may hold (blind_advance_max) and the check's 0.5 mm
         # the along-path offset is smoothed (weight 0.2 per observation), so the depth a fixed point
         # accounts for lags it by about four frames: 0.27 mm at 2 mm/s on top of the budget
         trust_slack=3e-4,
         detection="progress: the observations stop moving with the needle (NO_PROGRESS), blind-advance budget "
                   "(1 mm) -> TRACKING_LOST",
-        reaction="needle brakes and holds, the probe stops on the held point; the needle withdraws 1.95 mm under "
+        reaction="needle brakes and holds, the probe stops on the held point; the needle withdraws 3.5 mm under "
                  "the held probe (STUCK_CHECK): the point does not come back with it -> TIP_UNCONFIRMED, "
                  "fault -> quick stop"),
     Row("shaft-crossing false lock (out-of-plane, probe at its limit)", "tracker_shaft_crossing",
