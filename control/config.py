@@ -187,11 +187,12 @@ class SupervisorConfig(StrictModel):
                                                  "tissue, m")
     stuck_check_distance: float = Field(5e-4, ge=0,
                                         description="a tip the image shows held behind the needle past the budget is "
-                                                    "checked by withdrawing the needle this far past the deficit, the "
-                                                    "probe held: a tip that moves back with it is the needle's, held "
-                                                    "by friction, and the budget rises to STICK_SLIP_MARGIN times the "
-                                                    "deficit (up to blind_advance_max); one that does not is not the "
-                                                    "tip (TIP_UNCONFIRMED). m (0: no check, the search times out)")
+                                                    "checked by withdrawing the needle, the probe held, by up to "
+                                                    "blind_advance_max plus this: a tip that comes back with it by half "
+                                                    "this is the needle's, held by friction, and the budget rises to "
+                                                    "STICK_SLIP_MARGIN times the deficit the withdrawal showed (up to "
+                                                    "blind_advance_max); one that does not is not the tip "
+                                                    "(TIP_UNCONFIRMED). m (0: no check, the search times out)")
     follow_margin: float = Field(0.5, ge=0, lt=1,
                                  description="the tip counts as followable while the probe can bring it within this "
                                              "fraction of the slice half-width of the imaging plane (and inside the "

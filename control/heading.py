@@ -13,10 +13,11 @@ least squares, its direction the heading. Only the image's own components (later
 are fitted: the tip's elevation comes from the echo fit and from where the probe was, so its slope
 is noise and lag (out of plane at 45 deg with bending it turned a fitted heading 12 deg from the
 true tangent where the calibrated axis was 3 deg off). The elevation slope is the calibrated axis's
-plus the elevation drift the estimator measured, the same rate its prediction moves the tip by. The fit stands only when the samples span `min_travel`
-and the tip moved at least `min_rate` of the needle's advance (a tip that stays put while the
-needle advances is not heading anywhere: the progress check deals with that), and within
-`max_turn_deg` of the calibrated axis; otherwise the calibrated axis is the heading.
+plus the elevation drift the estimator measured, the same rate its prediction moves the tip by.
+The fit stands only when the samples span `min_travel` and the tip moved at least `min_rate` of the
+needle's advance (a tip that stays put while the needle advances is not heading anywhere: the
+progress check deals with that), and within `max_turn_deg` of the calibrated axis; otherwise the
+calibrated axis is the heading.
 Nothing here reads the simulated world.
 """
 from __future__ import annotations

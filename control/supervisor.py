@@ -460,12 +460,12 @@ class Supervisor:
         than blind_advance_max, for STUCK_SETTLE? Then the check starts (it sets self._check)."""
         cfg = self.cfg
         held = None if estimate is None else estimate.held_tip
+        travel = None if held is None else self.blind_travel(stages, estimate)
         # held at rest, the tip's deficit grew by the compression the tissue gave back
-        deficit = None if held is None else self.blind_travel(stages, estimate) + self._lag_at_stop
+        deficit = None if held is None else travel + self._lag_at_stop
         if (held is None or cfg.stuck_check_distance <= 0.0 or not self._axis_in_image
                 or self.blind_advance >= cfg.blind_advance_max or deficit > cfg.blind_advance_max
-                or abs(stages.velocity["needle"]) > cfg.stopped_speed
-                or self._budget_left(self.blind_travel(stages, estimate))):
+                or abs(stages.velocity["needle"]) > cfg.stopped_speed or self._budget_left(travel)):
             self._held_since = None
             return False
         if self._held_since is None:
@@ -475,8 +475,8 @@ class Supervisor:
         self._held_since = None
         s = stages.position["needle"]
         # the withdrawal covers the most friction may hold (the estimate of the deficit misses the axial
-        # loss: a development run's tip came back 0.17 mm of a withdrawal made to the estimate) and the
-        # check distance; it ends as soon as the tip has come back
+        # loss: on the accuracy suite's stick-slip seed 0 the tip came back 0.17 mm of a withdrawal made
+        # to the estimate) and the check distance; it ends as soon as the tip has come back
         self._check = StuckCheck(deficit, s, s - cfg.blind_advance_max - cfg.stuck_check_distance)
         self._sightings, self._moved_back, self._at_check_depth = (), 0.0, None
         self._emit(Event(t, SOURCE, "STUCK_TIP_CHECK",
@@ -546,7 +546,7 @@ class Supervisor:
         cfg = self.cfg
         remaining = self.remaining(estimate)
         ahead = float(np.clip(remaining, 0.0, self.blind_advance))
-        way = self.needle.direction if estimate.heading is None else estimate.heading
+        way = self.needle.way(estimate.heading)
         problem = self.workspace.follow_problem(estimate.tip_position + way * ahead)
         if problem is not None:
             self._named_stop(t, "TIP_UNREACHABLE", f"the probe can no longer follow the tip: {problem}", stages)
