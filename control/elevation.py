@@ -71,13 +71,14 @@ class ElevationConfig(StrictModel):
 class EchoSample:
     t: float          # acquisition time, s
     probe_y: float    # probe elevation (imaging plane) in W, m
-    depth: float      # needle encoder depth, m
+    travel: float     # how far along the axis the tip has cut (encoder, lag, and what the image shows), m
     echo: float       # echo contrast, grey levels
+    travel_variance: float = 0.0   # of `travel`, from the tracker's noise, m^2
 
 
 @dataclass(frozen=True)
 class ElevationFix:
-    y: float            # tip elevation in W at the newest sample (at its needle depth), m
+    y: float            # tip elevation in W at the newest sample (at its travel), m
     variance: float     # m^2
     samples: int
     spread: float       # std of the samples' probe elevations, m
@@ -108,9 +109,12 @@ def prior_curvature(peak_echo: float, half_slice: float) -> float:
 def fit_elevation(samples: Sequence[EchoSample], curvature_prior: float, drift: float,
                   cfg: ElevationConfig) -> Optional[ElevationFix]:
     """The vertex of the echo parabola over `samples` (the newest last), or None where they do not
-    locate it. `drift` (the tip's elevation change per metre of insertion: the insertion axis's own
+    locate it. `drift` (the tip's elevation change per metre of travel: the insertion axis's own
     elevation component and the bending drift) moves each sample's probe elevation to the newest
-    sample's depth first, so a tip moving in elevation during the window does not smear the fit."""
+    sample's travel first, so a tip moving in elevation during the window does not smear the fit.
+    The travel is the tip's own, not the encoder's: a tip that sticks while the needle advances (and
+    then slips) stays at one elevation, and moving its samples by the encoder's travel would put the
+    fix ahead of it by the axis's elevation share of what the tissue held back."""
     if not samples:
         return None
     newest = samples[-1]
@@ -122,7 +126,7 @@ def fit_elevation(samples: Sequence[EchoSample], curvature_prior: float, drift: 
     keep = ok & (g >= floor)
     if int(keep.sum()) < cfg.min_samples:
         return None
-    p = np.array([s.probe_y - drift * (s.depth - newest.depth) for s in samples], float)[keep]
+    p = np.array([s.probe_y - drift * (s.travel - newest.travel) for s in samples], float)[keep]
     g = g[keep]
     centre = float(p.mean())
     x = p - centre
@@ -155,7 +159,8 @@ def fit_elevation(samples: Sequence[EchoSample], curvature_prior: float, drift: 
     if not (x.min() - cfg.max_extrapolation <= offset <= x.max() + cfg.max_extrapolation):
         return None
     grad = np.array([0.0, 0.0, -1.0 / (2.0 * e), b / (2.0 * e * e)])
-    variance = max(float(grad @ cov @ grad), cfg.min_sigma ** 2)
+    # the fix is the tip's elevation at the newest sample's travel: that travel's noise moves it whole
+    variance = max(float(grad @ cov @ grad) + drift ** 2 * newest.travel_variance, cfg.min_sigma ** 2)
     return ElevationFix(y=centre + float(offset), variance=variance, samples=int(len(g)), spread=spread,
                         curvature=float(-e), peak=float(a - b * b / (4.0 * e)))
 

@@ -455,6 +455,7 @@ class TipEstimator:
             return self._widen_if_lost(state, obs.t_acquired), d2, Outcome.GATED
         offset = self.region.along_path_offset(z_rest, depth, lag)
         sighting = (depth, lag, z_rest)
+        echo = self._echo_sample(obs, state, z_rest, R, depth, lag, offset)
         if not state.confirmed:
             behind = state.reference.behind(offset, depth, self.region.offset_drift(depth),
                                             slack=self.pcfg.consistency_tolerance)
@@ -464,7 +465,7 @@ class TipEstimator:
             streak = state.streak + 1 if consistent else 1
             mean = offset if offset is None or streak == 1 or state.candidate_offset is None else \
                 state.candidate_offset + (offset - state.candidate_offset) / streak
-            pending = (state.pending_echoes if streak > 1 else ()) + self._echo_sample(obs, z_rest, depth)
+            pending = (state.pending_echoes if streak > 1 else ()) + echo
             if streak < self.pcfg.confirm_observations:
                 return replace(state, streak=streak, candidate=sighting, candidate_offset=mean, rejections=0,
                                misses=0, pending_echoes=pending, seen=(obs.t_acquired, z_rest.copy())), d2, Outcome.CANDIDATE
@@ -482,7 +483,7 @@ class TipEstimator:
             return self._reject(state, obs, self._no_progress(behind), held=z_rest)
         reference = state.reference.follow(smoothed, depth, self.region.offset_drift(depth))
         if state.confirmed:
-            echoes = state.echoes + self._echo_sample(obs, z_rest, depth)
+            echoes = state.echoes + echo
         else:
             echoes = state.echoes + state.pending_echoes
         echoes = tuple(e for e in echoes if obs.t_acquired - e.t <= self.elevation.window)
@@ -559,12 +560,33 @@ class TipEstimator:
         self._slips[id(obs)] = step
         return replace(state, P=P)
 
-    @staticmethod
-    def _echo_sample(obs: TipObservation, z_world: np.ndarray, depth: float) -> tuple:
+    def _echo_sample(self, obs: TipObservation, state: _FilterState, z_rest: np.ndarray, R: np.ndarray,
+                     depth: float, lag: float, offset: Optional[float]) -> tuple:
+        """The observation's echo at the probe's elevation, with how far the tip has cut along the axis
+        (control/elevation.py, fit_elevation): the lag model's travel plus the along-path offset, the
+        box's offset from the track's reference (the offset of a tip that moves with the needle)
+        shrunk by how far a sticking tip falls behind (a deficit uniform up to
+        plausibility.slip_allowance) against the box's noise (the measured scatter, unfloored: the
+        shipped tracker is sub-pixel; or the configured R before any is measured; seen across the
+        axis's in-plane share it grows by 1 / |d_xz|^2). A precise tracker shows each stick; a noisy
+        one leaves the encoder's travel (so the fit is not smeared by its noise), and the fix's
+        variance takes what is left of the noise."""
         echo = float(getattr(obs, "echo", float("nan")))
         if not np.isfinite(echo):
             return ()
-        return (EchoSample(obs.t_acquired, float(z_world[1]), float(depth), echo),)
+        if offset is None:
+            return (EchoSample(obs.t_acquired, float(z_rest[1]), float(depth - lag), echo),)
+        centre = offset if state.reference.offset is None else state.reference.offset
+        rows = [0, 2]
+        u = self._axis_in_image
+        measured = state.scatter.along(u)
+        in_image = float(u @ R[np.ix_(rows, rows)] @ u) if measured is None else \
+            measured / max(obs.confidence, 1e-3) ** 2
+        noise = in_image / self._axis_in_image_norm ** 2
+        deficit = self.pcfg.slip_allowance ** 2 / 12.0
+        weight = deficit / (deficit + noise) if deficit > 0.0 else 0.0
+        travel = depth - lag + centre + weight * (offset - centre)
+        return (EchoSample(obs.t_acquired, float(z_rest[1]), float(travel), echo, weight * noise),)
 
     def _elevation(self, state: _FilterState, echoes: tuple, depth: float) -> dict:
         """The elevation fix of the window (or None) and what follows from it: the curvature prior, the

@@ -18,10 +18,11 @@ FRAME_EVERY = 8
 ECHO = SimulatedTrackerConfig(echo_peak=200.0)
 
 
-def follow_estimate(Plant, seconds, tracker, speed=0.002, entry_error=(0.0, 0.0, 0.0), elevation_drift=0.0):
+def follow_estimate(Plant, seconds, tracker, speed=0.002, entry_error=(0.0, 0.0, 0.0), elevation_drift=0.0,
+                    config=None):
     """Insert at `speed`; the probe follows the *estimate* (lateral, and elevation plus the dither),
     as the MPC would. Per frame: (t, true tip, estimate, probe elevation)."""
-    config = ControlConfig()
+    config = config or ControlConfig()
     plant = Plant(config, bending=0.0, entry_error=entry_error, elevation_drift=elevation_drift, axial_lag=0.0)
     est = TipEstimator(config)
     sim = SimulatedTracker(tracker, plant.imaging, seed=0)
@@ -78,6 +79,37 @@ def test_follows_an_out_of_plane_drift_and_estimates_its_rate(plant_cls):
                             elevation_drift=0.1)
     # without echoes the probe stays where the tip was: it falls behind by nearly all of the drift
     assert max(abs(truth[1] - probe_y) for _, truth, _, probe_y in blind) > 0.7e-3
+
+
+def _crossing_config():
+    import math
+    base = ControlConfig()
+    direction = (0.0, math.cos(math.radians(30)), math.sin(math.radians(30)))     # 60 deg out of the plane
+    return base.model_copy(update={"needle": base.needle.model_copy(update={"direction": direction})})
+
+
+def test_a_tip_that_sticks_while_a_crossing_needle_advances_keeps_its_elevation(plant_cls):
+    """A needle crossing the plane whose tip the tissue holds until the needle is 0.8 mm ahead, then
+    lets go: the tip moves in elevation in steps of 0.7 mm. The echo's samples are moved to the
+    newest one by the travel the image shows, not the encoder's alone, so the elevation fix stays on
+    the held tip instead of running ahead of it with the needle (by up to 0.7 mm: p90 0.76 mm with
+    the encoder's travel, 0.41 mm with the image's)."""
+
+    class StickingPlant(plant_cls):
+        def offset(self):
+            return super().offset() - (self.axes["needle"].position % 0.8e-3) * self.needle.direction
+
+    precise = SimulatedTrackerConfig(echo_peak=200.0, pixel_sigma=0.3)   # about the shipped tracker's scatter
+    records = follow_estimate(StickingPlant, 4.0, precise, speed=0.001, config=_crossing_config())
+    assert np.percentile(elevation_errors(records, after=2.0), 90) < 0.55e-3
+
+
+def test_a_noisy_tracker_leaves_the_encoder_travel_for_a_tip_that_moves_with_the_needle(plant_cls):
+    """1.5 px of box noise is about 1 mm along a needle crossing the plane at 60 deg: taken as it is it
+    would smear the echo's samples over the beam (p90 0.9 mm off); weighed against the slips the
+    calibration allows it leaves the encoder's travel, and the fix stays on the tip."""
+    records = follow_estimate(plant_cls, 4.0, ECHO, speed=0.001, config=_crossing_config())
+    assert np.percentile(elevation_errors(records, after=2.0), 90) < 0.1e-3
 
 
 def _estimate(t, drift, status=TrackingStatus.TRACKING):

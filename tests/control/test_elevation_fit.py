@@ -72,6 +72,21 @@ def test_drift_rate_from_fixes_and_its_use_in_one_fit():
     assert fix is not None and abs(fix.y - (0.3e-3 + 0.12e-3)) < 0.05e-3
 
 
+def test_the_newest_samples_travel_noise_widens_the_fix():
+    """The fix is the tip's elevation at the newest sample's travel, so that travel's noise moves it
+    whole: drift^2 times its variance adds to the fix's."""
+    rng = np.random.default_rng(7)
+    dither = 0.1e-3 * np.sin(2 * np.pi * np.arange(30) / 30)
+    window = samples(dither, 0.2e-3, profile(rng))
+    prior = prior_curvature(200.0, HALF_SLICE)
+    exact = fit_elevation(window, prior, 0.5, CFG)
+    noisy = window[:-1] + [EchoSample(window[-1].t, window[-1].probe_y, window[-1].travel, window[-1].echo,
+                                      travel_variance=(0.2e-3) ** 2)]
+    widened = fit_elevation(noisy, prior, 0.5, CFG)
+    assert widened.y == exact.y
+    assert widened.variance == pytest.approx(exact.variance + 0.25 * (0.2e-3) ** 2)
+
+
 def test_echo_on_rendered_frames_locates_the_tip_in_elevation():
     """The simulator's images at probe elevations around the tip: the echo measured around the tip's
     pixel, fitted, gives the tip's elevation (the fit knows nothing of the beam)."""
