@@ -12,7 +12,6 @@ import numpy as np
 
 from needle.control.config import NeedleKinematics, ProbeKinematics
 from needle.geometry import ImageGeometry, ProbePose
-from needle.types import PROBE_AXES
 
 
 @dataclass(frozen=True)
