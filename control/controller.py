@@ -169,7 +169,7 @@ class ControlLoop:
                              np.array(inp.current_acceleration), estimate.tip_position,
                              target_depth, self._overshoot_sign(intent, start["needle"][0]),
                              intent.needle_speed_bounds, intent.probe_offsets, self.config.supervisor.probe_contact_z,
-                             intent.probe_holds)
+                             intent.probe_holds, intent.probe_hold_elevation)
         moving = self.mode in MOTION_MODES
         result = self.mpc.solve(t, problem) if moving else self.mpc.fallback(t, problem, status="hold")
         verdict = self.safety.check_plan(t + self.config.mpc.dt, self.mode, start, result.reference, estimate,

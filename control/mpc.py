@@ -71,8 +71,10 @@ class MPCProblem:
     probe_offsets: np.ndarray     # (N, 2) lateral, elevation offsets of the probe from the predicted tip
     contact_z: float              # probe face depth in W
     # the probe holds where the plan starts instead of following the tip (a stuck-tip check,
-    # control/supervisor.py: the needle withdraws under a probe that stands still)
+    # control/supervisor.py: the needle withdraws under a probe that stands still), in elevation at
+    # hold_elevation (W, m) where that is given
     probe_holds: bool = False
+    hold_elevation: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -114,14 +116,14 @@ class NeedleProbeMPC:
         # speed bounds; few variables keep the QP small and fast
         over, lo_s, hi_s = ca.SX.sym("over"), ca.SX.sym("lo_s"), ca.SX.sym("hi_s")
         x = ca.vertcat(ca.vec(u), over, lo_s, hi_s)
-        n_par = 4 + 4 + 4 + 3 + 1 + 1 + 2 * N + 2 * N + 1 + 1
+        n_par = 4 + 4 + 4 + 3 + 1 + 1 + 2 * N + 2 * N + 1 + 1 + 1
         par = ca.SX.sym("par", n_par)
         p0, v0, a_prev, tip = par[0:4], par[4:8], par[8:12], par[12:15]
         s_target, sign = par[15], par[16]
         v_lo, v_hi = par[17:17 + N], par[17 + N:17 + 2 * N]
         offsets = ca.reshape(par[17 + 2 * N:17 + 4 * N], N, 2)
         z_contact = par[17 + 4 * N]
-        hold = par[18 + 4 * N]
+        hold, hold_y = par[18 + 4 * N], par[19 + 4 * N]
 
         cost = 0
         g, lbg, ubg = [], [], []
@@ -142,7 +144,7 @@ class NeedleProbeMPC:
             probe_w = pos[1:4].T + self.home
             # where the probe should be: over the predicted tip (plus the offsets), or where it starts
             aim_x = (1 - hold) * (tip_k[0] + offsets[k, 0]) + hold * (p0[1] + self.home[0])
-            aim_y = (1 - hold) * (tip_k[1] + offsets[k, 1]) + hold * (p0[2] + self.home[1])
+            aim_y = (1 - hold) * (tip_k[1] + offsets[k, 1]) + hold * hold_y
             cost += w.depth * (s - s_target) ** 2
             cost += w.lateral * (probe_w[0] - aim_x) ** 2
             cost += w.elevation * (probe_w[1] - aim_y) ** 2
@@ -189,9 +191,10 @@ class NeedleProbeMPC:
         v0, slack = float(problem.velocity[NEEDLE]), self.amax[NEEDLE] * self.cfg.dt * np.arange(1, self.horizon + 1)
         v_lo = np.minimum(lo, v0 + slack)   # a needle faster than allowed must only brake at full rate
         v_hi = np.maximum(hi, v0 - slack)
+        hold_y = problem.position[2] + self.home[1] if problem.hold_elevation is None else problem.hold_elevation
         return np.concatenate([problem.position, problem.velocity, problem.acceleration, problem.tip,
                                [problem.target_depth, problem.overshoot_sign], v_lo, v_hi,
-                               offsets.T.reshape(-1), [problem.contact_z, float(problem.probe_holds)]]).astype(float)
+                               offsets.T.reshape(-1), [problem.contact_z, float(problem.probe_holds), hold_y]]).astype(float)
 
     def solve(self, t: float, problem: MPCProblem) -> MPCResult:
         par = self.parameters(problem)

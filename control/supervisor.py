@@ -25,7 +25,8 @@ a tip that stays put while the needle advances. So the supervisor asks the tissu
 showing a tip held behind the needle for STUCK_SETTLE while searching, by no more than
 `blind_advance_max` (the most friction is taken to hold, whatever the tissue), it withdraws the needle
 (only back: the safety layer holds it to that) by up to `blind_advance_max` plus
-`stuck_check_distance`, the probe brought to rest and held. A tip held by friction comes back with
+`stuck_check_distance`, the probe brought to rest and held (in elevation where the estimate has the
+tip, for a tip lost well inside the slice). A tip held by friction comes back with
 the needle once the compression is gone; a fixed feature does not move, nor does a box fixed in the
 image while the probe stands still (the return is measured only then). A tip that came back by half
 the check distance (along the axis, as the image shows it) is the needle's: the budget rises to
@@ -181,7 +182,8 @@ class Intent:
     probe_offsets: np.ndarray
     target: np.ndarray
     needle_may_advance: bool
-    probe_holds: bool = False   # the probe comes to rest where it is and holds (STUCK_CHECK)
+    probe_holds: bool = False   # the probe comes to rest and holds (STUCK_CHECK) ...
+    probe_hold_elevation: Optional[float] = None   # ... at this elevation (W, m; None: where it is)
 
 
 @dataclass(frozen=True)
@@ -192,6 +194,7 @@ class StuckCheck:
     deficit: float
     from_depth: float
     depth: float
+    elevation: Optional[float] = None    # where the probe holds in elevation (W, m; None: where it is)
 
 
 def tip_sigma_max(estimate: StateEstimate) -> float:
@@ -477,7 +480,11 @@ class Supervisor:
         # the withdrawal covers the most friction may hold (the estimate of the deficit misses the axial
         # loss: on the accuracy suite's stick-slip seed 0 the tip came back 0.17 mm of a withdrawal made
         # to the estimate) and the check distance; it ends as soon as the tip has come back
-        self._check = StuckCheck(deficit, s, s - cfg.blind_advance_max - cfg.stuck_check_distance)
+        # a tip lost well inside the slice is where the estimate has it in elevation (the needle stood,
+        # or went back along its path): the probe holds there, not where the sweep happened to be, so a
+        # tip found again under it is in its plane (without dither the estimate is pinned to that plane)
+        elevation = float(estimate.tip_position[1]) if self._loss_in_slice else None
+        self._check = StuckCheck(deficit, s, s - cfg.blind_advance_max - cfg.stuck_check_distance, elevation)
         self._sightings, self._moved_back, self._at_check_depth = (), 0.0, None
         self._emit(Event(t, SOURCE, "STUCK_TIP_CHECK",
                          f"the image shows a tip held {deficit * 1e3:.2f} mm behind the needle (blind travel and the "
@@ -596,7 +603,8 @@ class Supervisor:
         elif mode is Mode.SEARCH:
             offsets = self.search_offsets(t - self._entered + dt * np.arange(1, horizon + 1))
         return Intent(mode, MOVING_AXES.get(mode, frozenset()), float(target_depth), bounds, offsets,
-                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK)
+                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK,
+                      probe_hold_elevation=self._check.elevation if mode is Mode.STUCK_CHECK and self._check else None)
 
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
         """Sweep around the predicted tip: elevation back and forth (first to the side the drift points

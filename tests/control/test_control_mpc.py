@@ -137,6 +137,22 @@ def test_infeasible_start_falls_back_to_braking_with_an_event():
     assert np.all(np.abs(np.diff(np.concatenate([[VMAX[1]], v]))) <= AMAX[1] * CFG.mpc.dt + 1e-12)
 
 
+def test_a_holding_probe_stands_still_laterally_and_goes_to_the_hold_elevation():
+    """The stuck-tip check's probe: it follows no tip (which moves back with the withdrawing needle)
+    and, given a hold elevation, goes there and stays; without one it stays in elevation too."""
+    tip = ENTRY + 0.02 * D
+    start = np.array([0.02, tip[0] - MPC.home[0], tip[1] - MPC.home[1], CFG.supervisor.probe_contact_z - MPC.home[2]])
+    plan = lambda **hold: MPC.solve(0.0, MPCProblem(start, np.zeros(4), np.zeros(4), tip + np.array([2e-3, 1e-3, 0.0]),
+                                                    0.015, -1.0, MODE_BOUNDS["retract"], np.zeros((N, 2)),
+                                                    CFG.supervisor.probe_contact_z, probe_holds=True, **hold))
+    held, moved = plan(), plan(hold_elevation=tip[1] + 0.4e-3)
+    assert held.success and moved.success
+    for result in (held, moved):
+        assert np.abs(result.positions[:, 1] - start[1]).max() < 1e-5        # lateral: stays
+    assert np.abs(held.positions[:, 2] - start[2]).max() < 1e-5              # elevation: stays
+    assert abs(moved.positions[-1, 2] - start[2] - 0.4e-3) < 0.05e-3          # ... or goes to the hold
+
+
 def test_a_solver_that_stops_early_is_not_trusted():
     # OSQP with a handful of iterations returns something; our own constraint check must catch it
     mpc = NeedleProbeMPC(ControlConfig(mpc=MPCConfig(solver="osqp", max_iterations=10)))

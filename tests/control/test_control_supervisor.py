@@ -303,6 +303,28 @@ def test_a_tip_held_behind_the_needle_is_checked_by_withdrawing_the_needle_under
     assert intent.needle_target_depth == pytest.approx(0.02 - cfg.blind_advance_max - cfg.stuck_check_distance)
 
 
+@pytest.mark.parametrize("offset, sigma, at_the_tip", [(-0.3e-3, 5e-5, True),
+                                                       (CFG.probe.slice_thickness / 2 - 2e-4, 1e-4, False)])
+def test_the_check_holds_the_probe_where_the_estimate_has_a_tip_lost_inside_the_slice(offset, sigma, at_the_tip):
+    """A tip lost well inside the slice is where the estimate has it in elevation (the needle stood):
+    the probe holds there, not where the sweep was (a tip found again under a probe held still is
+    pinned to its plane, 0.3-0.5 mm off on development seed 13 of the stick-slip set-up). One lost
+    near the slice edge may have left it: the probe holds where it is."""
+    cfg = CFG.supervisor
+    sup = _searching_after_tracking(sigma, offset)
+    held = kinematic_tip(0.02 - 1.5 * cfg.blind_advance)
+    tip = kinematic_tip(0.02) + np.array([0.0, offset, 0.0])
+    behind = estimate(1.2, tip, sigma=3e-3, status=TrackingStatus.LOST,
+                      confirmed_depth=0.02 - 1.5 * cfg.blind_advance, held=held, seen=held)
+    sup.step(1.2, stages(needle=0.02), behind)
+    intent = sup.step(1.2 + STUCK_SETTLE + 0.01, stages(needle=0.02), behind)
+    assert sup.mode is Mode.STUCK_CHECK and intent.probe_holds
+    if at_the_tip:
+        assert intent.probe_hold_elevation == pytest.approx(tip[1])
+    else:
+        assert intent.probe_hold_elevation is None
+
+
 def test_a_held_tip_that_comes_back_with_the_needle_raises_the_budget_and_the_insertion_goes_on():
     cfg = CFG.supervisor
     sup, held, behind = _held_tip_search()
