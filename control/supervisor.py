@@ -477,13 +477,13 @@ class Supervisor:
             return False
         self._held_since = None
         s = stages.position["needle"]
-        # the withdrawal covers the most friction may hold (the estimate of the deficit misses the axial
-        # loss: on the accuracy suite's stick-slip seed 0 the tip came back 0.17 mm of a withdrawal made
-        # to the estimate) and the check distance; it ends as soon as the tip has come back
         # a tip lost well inside the slice is where the estimate has it in elevation (the needle stood,
         # or went back along its path): the probe holds there, not where the sweep happened to be, so a
         # tip found again under it is in its plane (without dither the estimate is pinned to that plane)
         elevation = float(estimate.tip_position[1]) if self._loss_in_slice else None
+        # the withdrawal covers the most friction may hold (the estimate of the deficit misses the axial
+        # loss: on the accuracy suite's stick-slip seed 0 the tip came back 0.17 mm of a withdrawal made
+        # to the estimate) and the check distance; it ends as soon as the tip has come back
         self._check = StuckCheck(deficit, s, s - cfg.blind_advance_max - cfg.stuck_check_distance, elevation)
         self._sightings, self._moved_back, self._at_check_depth = (), 0.0, None
         self._emit(Event(t, SOURCE, "STUCK_TIP_CHECK",
@@ -582,7 +582,7 @@ class Supervisor:
         s = stages.position["needle"]
         horizon, dt = self.config.mpc.horizon, self.config.mpc.dt
         offsets = np.zeros((horizon, 2))
-        target_depth, bounds, advance = s, (0.0, 0.0), False
+        target_depth, bounds, advance, hold_elevation = s, (0.0, 0.0), False, None
         if mode is Mode.APPROACH and cfg.approach_depth is not None:
             target_depth, bounds = cfg.approach_depth, (-cfg.approach_speed, cfg.approach_speed)
         elif mode is Mode.INSERT and estimate is not None:
@@ -600,11 +600,11 @@ class Supervisor:
             target_depth, bounds = 0.0, (-cfg.retract_speed, 0.0)
         elif mode is Mode.STUCK_CHECK and self._check is not None:
             target_depth, bounds = self._check.depth, (-cfg.correction_speed, 0.0)
+            hold_elevation = self._check.elevation
         elif mode is Mode.SEARCH:
             offsets = self.search_offsets(t - self._entered + dt * np.arange(1, horizon + 1))
         return Intent(mode, MOVING_AXES.get(mode, frozenset()), float(target_depth), bounds, offsets,
-                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK,
-                      probe_hold_elevation=self._check.elevation if mode is Mode.STUCK_CHECK and self._check else None)
+                      self.target, advance, probe_holds=mode is Mode.STUCK_CHECK, probe_hold_elevation=hold_elevation)
 
     def search_offsets(self, tau: np.ndarray) -> np.ndarray:
         """Sweep around the predicted tip: elevation back and forth (first to the side the drift points
