@@ -39,6 +39,10 @@ class PlanStep:
     lateral_miss: float       # distance from the target to the insertion line through the tip, m
     faults: tuple
     mpc_problem: MPCProblem   # what the MPC was asked (for logs and replay)
+    # the estimator tracks the tip, tightly (Supervisor.located), whatever the mode: the estimate's
+    # status reads SEARCHING for as long as the search goes on, which can outlast the re-acquisition
+    # (a search ends only with blind-advance budget left to spend)
+    located: bool = False
 
 
 class ControlLoop:
@@ -152,6 +156,7 @@ class ControlLoop:
             # not command them), setpoints restart from where the stages really are
             self.safety.reset(t, measured)
             self.trajectory.reset(measured)
+        located = self.supervisor.located(estimate)
         if self.mode is Mode.SEARCH:
             estimate = replace(estimate, status=TrackingStatus.SEARCHING)
         self._estimate = estimate
@@ -190,7 +195,7 @@ class ControlLoop:
         return PlanStep(t, self.mode, estimate, intent, result,
                         needle.along_path_distance(estimate.tip_position, self.supervisor.target, estimate.heading),
                         needle.lateral_miss(estimate.tip_position, self.supervisor.target, estimate.heading),
-                        tuple(faults) + tuple(verdict.faults), problem)
+                        tuple(faults) + tuple(verdict.faults), problem, located)
 
     def cycle(self, t: float) -> tuple[StageCommand, ...]:
         """Drive-cycle step: next jerk-limited setpoints, checked by the safety layer."""

@@ -334,9 +334,7 @@ class Supervisor:
         elif mode is Mode.TRACKING_LOST and abs(stages.velocity["needle"]) <= cfg.stopped_speed:
             fired.append(Trigger.NEEDLE_STOPPED)
         elif mode is Mode.SEARCH:
-            if (estimate is not None and estimate.status is TrackingStatus.TRACKING
-                    and tip_sigma_max(estimate) <= cfg.max_tip_sigma
-                    and self._budget_left(self.blind_travel(stages, estimate))):
+            if self.located(estimate) and self._budget_left(self.blind_travel(stages, estimate)):
                 fired.append(Trigger.REACQUIRED)
             elif self._stuck_tip(t, stages, estimate):
                 fired.append(Trigger.STUCK_TIP)
@@ -349,8 +347,7 @@ class Supervisor:
         elif mode is Mode.TARGET_REACHED:
             if cfg.hold_time is not None and t - self._entered >= cfg.hold_time:
                 fired.append(Trigger.RETRACT)
-            elif (estimate is not None and estimate.status is TrackingStatus.TRACKING
-                  and tip_sigma_max(estimate) <= cfg.max_tip_sigma and self.off_target(estimate)):
+            elif self.located(estimate) and self.off_target(estimate):
                 fired.append(Trigger.RETARGET)
         elif (mode is Mode.RETRACT and s <= cfg.retracted_depth
               and abs(stages.velocity["needle"]) <= cfg.settle_speed):
@@ -358,6 +355,12 @@ class Supervisor:
         return fired
 
     # --------------------------------------------------------------- checks
+    def located(self, estimate: Optional[StateEstimate]) -> bool:
+        """The estimator tracks the tip and knows where it is to within max_tip_sigma: what a search
+        needs to end and an insertion to start (a search also needs blind-advance budget left)."""
+        return (estimate is not None and estimate.status is TrackingStatus.TRACKING
+                and tip_sigma_max(estimate) <= self.cfg.max_tip_sigma)
+
     def remaining(self, estimate: StateEstimate) -> float:
         """Along-path distance from where the tip will settle to the target (negative: past it):
         with a first-order axial lag the tip still has the lag built up so far to catch up. Both with
@@ -402,8 +405,7 @@ class Supervisor:
         if not stages.at_rest(cfg.settle_speed):
             return False
         # insertion starts only once the tip is seen and well located at the entry point
-        if (estimate is None or estimate.status is not TrackingStatus.TRACKING
-                or tip_sigma_max(estimate) > cfg.max_tip_sigma):
+        if not self.located(estimate):
             return False
         home = np.asarray(self.config.probe.home)
         tip = estimate.tip_position

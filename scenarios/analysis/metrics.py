@@ -55,15 +55,19 @@ def targeting(tip: np.ndarray, target: np.ndarray, heading: np.ndarray, axis: np
 NOT_APPLICABLE = "n/a"     # re-acquisition of an estimator that never tracks (open loop)
 
 
-def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes=None) -> list[dict]:
+def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes=None, located=None) -> list[dict]:
     """One entry per stretch where the tip is invisible (ground truth), with its cause: `occluded` (an
     occluder shadows the tip when the stretch starts) or `out_of_beam` (the tip left the beam's
     visibility edge or the image: drift), or `search_sweep` (it started while the probe swept on
-    purpose, `modes` given). How long until the estimator noticed (status no longer
-    'tracking'), and how long until it tracked again, timed from the visibility change: the end of the
+    purpose, `modes` given). How long until the loop noticed (its estimate's `status` no longer
+    'tracking'), how long until the estimator had the tip again (`located`: tracked, tightly;
+    `status` 'tracking' where not given) and how long until the loop went on (`time_to_resume_s`:
+    `status` 'tracking' again, the search over), timed from the visibility change: the end of the
     occluder for an occlusion (whether or not the tip is still in the beam then), the tip's return into
     the beam otherwise (`time_to_reacquire_after_in_beam_s` times every loss from the latter).
-    `tracks` False (open loop): the re-acquisition times are "n/a"."""
+    `tracks` False (open loop): these times are "n/a"."""
+    tracking = np.asarray(status) == "tracking"
+    located = tracking if located is None else np.asarray(located, dtype=bool)
     events = []
     for start, end in _runs(absent):
         t_start = float(t[start])
@@ -72,10 +76,10 @@ def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes
         visible_again = in_beam_again if occluder is None else float(occluder[1])
         detected = next((t[i] for i in range(start, len(t)) if status[i] != "tracking"), None)
 
-        def reacquired_after(moment):
+        def first_after(moment, flags):
             if moment is None:
                 return None
-            first = next((t[i] for i in range(len(t)) if t[i] >= moment - 1e-9 and status[i] == "tracking"), None)
+            first = next((t[i] for i in range(len(t)) if t[i] >= moment - 1e-9 and flags[i]), None)
             return None if first is None else float(first - moment)
 
         cause = ("occluded" if occluder is not None
@@ -84,9 +88,10 @@ def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes
                        "duration_s": float((in_beam_again if in_beam_again is not None else t[-1]) - t_start),
                        "visible_again_t": visible_again, "in_beam_again_t": in_beam_again,
                        "detection_delay_s": None if detected is None or not tracks else float(detected - t_start),
-                       "time_to_reacquire_s": reacquired_after(visible_again) if tracks else NOT_APPLICABLE,
-                       "time_to_reacquire_after_in_beam_s": reacquired_after(in_beam_again) if tracks
-                       else NOT_APPLICABLE})
+                       "time_to_reacquire_s": first_after(visible_again, located) if tracks else NOT_APPLICABLE,
+                       "time_to_reacquire_after_in_beam_s": first_after(in_beam_again, located) if tracks
+                       else NOT_APPLICABLE,
+                       "time_to_resume_s": first_after(visible_again, tracking) if tracks else NOT_APPLICABLE})
     return events
 
 
@@ -249,7 +254,8 @@ def run_metrics(recorder, end_reason: str) -> dict:
     frame_compute = [a + b for a, b in zip(recorder.timings["tracker"], recorder.timings["plan"])]
     frame_misses = int(sum(c > scenario.frame_period for c in frame_compute))
     tracks = scenario.compare.estimator != "open_loop"
-    losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks, modes=modes)
+    losses = tracking_losses(t, absent, status, world.config.occlusions, tracks=tracks, modes=modes,
+                             located=s["located"])
     for loss, settled_error in zip(losses, elevation_after_reacquisition(t, truth, estimate, losses)):
         loss["elevation_error_after_reacquire_mm"] = settled_error
     settled = [abs(loss["elevation_error_after_reacquire_mm"]) for loss in losses

@@ -131,7 +131,7 @@ class RunRecorder:
         pose = world.probe_pose()
         est_px = world.geometry.probe_to_pixel(pose.world_to_probe(est)) if estimate is not None else (np.nan, np.nan)
         self._append(self.series, t=t, mode=step.mode.value,
-                     status=estimate.status.value if estimate is not None else "none",
+                     status=estimate.status.value if estimate is not None else "none", located=step.located,
                      truth=list(truth.tip_world), heading=list(truth.tip_heading), estimate=[float(v) for v in est], sigma=[float(v) for v in sigma],
                      elevation=truth.elevation_offset, visibility=truth.visibility, absent=truth.absent,
                      in_view=truth.in_view, tip_px=list(truth.tip_px), est_px=[float(v) for v in est_px],
@@ -143,7 +143,7 @@ class RunRecorder:
                                        "elevation": truth.elevation_offset, "visibility": truth.visibility,
                                        "absent": truth.absent, "probe": [pose.x, pose.y, pose.z],
                                        "depth": truth.encoder_depth})
-        self._write("loop/estimate", t, {"mode": step.mode.value, "estimate": estimate,
+        self._write("loop/estimate", t, {"mode": step.mode.value, "estimate": estimate, "located": step.located,
                                             "remaining": step.remaining, "lateral_miss": step.lateral_miss,
                                             "mpc": {"success": step.mpc.success, "status": step.mpc.status,
                                                     "solve_time": step.mpc.solve_time}})

@@ -125,11 +125,12 @@ def _refuse_shared_folders(path: Path, names: list[str]) -> None:
 
 ROW_KEYS = ("scenario", "estimator", "seed", "end_reason", "along_path_mm", "hold_along_mm", "hold_along_max_mm",
             "overshoot_mm", "in_beam_pct", "in_beam_outside_search_pct", "search_pct", "estimate_rms_mm",
-            "reacquire_s", "elevation_1s_mm", "drift_losses", "limit_violations", "wall_s")
+            "reacquire_s", "resume_s", "elevation_1s_mm", "drift_losses", "limit_violations", "wall_s")
 # Per-estimator summary over the suite's scenarios: (column, how the runs are combined).
 SUMMARY = (("hold_along_mm", "median abs"), ("hold_along_max_mm", "max"), ("overshoot_mm", "max"),
            ("in_beam_pct", "mean"), ("in_beam_outside_search_pct", "mean"), ("search_pct", "mean"),
-           ("estimate_rms_mm", "mean"), ("reacquire_s", "max"), ("elevation_1s_mm", "max"), ("drift_losses", "sum"))
+           ("estimate_rms_mm", "mean"), ("reacquire_s", "max"), ("resume_s", "max"), ("elevation_1s_mm", "max"),
+           ("drift_losses", "sum"))
 
 
 # Per scenario over its seeds (a suite with `seeds`): the comparison one seed cannot make.
@@ -140,18 +141,19 @@ PER_SCENARIO = (("hold_along_mm", "median abs"), ("hold_along_max_mm", "max"), (
 def summarise(name: str, scenario: Scenario, metrics: dict, wall: float) -> dict:
     """One table row: targeting at the last frame and over the final hold (against the target where
     the tissue has it), overshoot, the tip in the beam (overall and outside searches), searching, the
-    estimate's error, the slowest re-acquisition after an occlusion ends ("n/a" for an estimator that
-    never tracks), the worst elevation error 1 s after a re-acquisition, and the losses that drift
-    caused (the tip left the beam with no occluder)."""
+    estimate's error, the slowest re-acquisition after an occlusion ends and the slowest resumption of
+    the loop after one ("n/a" for an estimator that never tracks), the worst elevation error 1 s after
+    a re-acquisition, and the losses that drift caused (the tip left the beam with no occluder)."""
     targeting = metrics.get("targeting", {})
     hold = metrics.get("targeting_hold", {})
     losses = metrics.get("tracking_losses", [])
-    times = [loss.get("time_to_reacquire_s") for loss in losses if loss.get("cause") == "occluded"]
-    if any(value == "n/a" for value in times):
-        reacquire = "n/a"
-    else:
+
+    def slowest(key):
+        times = [loss.get(key) for loss in losses if loss.get("cause") == "occluded"]
+        if any(value == "n/a" for value in times):
+            return "n/a"
         known = [value for value in times if value is not None]
-        reacquire = max(known) if known else None
+        return max(known) if known else None
 
     def pct(key):
         value = metrics.get(key)
@@ -166,7 +168,8 @@ def summarise(name: str, scenario: Scenario, metrics: dict, wall: float) -> dict
             "hold_along_max_mm": hold.get("along_path_abs_max_mm"), "overshoot_mm": metrics.get("overshoot_mm"),
             "in_beam_pct": pct("tip_in_beam_fraction"), "in_beam_outside_search_pct": pct("tip_in_beam_outside_search_fraction"),
             "search_pct": pct("search_fraction"), "estimate_rms_mm": metrics.get("estimate_error_mm", {}).get("rms"),
-            "limit_violations": metrics.get("limit_violations"), "reacquire_s": reacquire,
+            "limit_violations": metrics.get("limit_violations"), "reacquire_s": slowest("time_to_reacquire_s"),
+            "resume_s": slowest("time_to_resume_s"),
             "elevation_1s_mm": metrics.get("elevation_error_after_reacquire_mm"),
             "drift_losses": metrics.get("losses_by_cause", {}).get("out_of_beam", 0), "wall_s": wall}
 

@@ -34,6 +34,23 @@ def test_a_loss_is_timed_from_the_occluders_end_not_from_the_sweep_finding_the_t
     assert loss["time_to_reacquire_after_in_beam_s"] == pytest.approx(0.3)
 
 
+def test_reacquisition_is_when_the_estimator_has_the_tip_and_resumption_when_the_search_ends():
+    """The estimator has the tip again 0.2 s after the occluder, but the search goes on to 4.8 s (the
+    loop waits for blind-advance budget): re-acquisition 0.2 s, resumption 0.8 s."""
+    t = _timeline()
+    absent = (t >= 2.0) & (t < 4.0)
+    status = np.where((t >= 2.2) & (t < 4.8), "searching", "tracking")
+    located = (t < 2.2) | (t >= 4.2)
+    [loss] = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),), located=located)
+    assert loss["time_to_reacquire_s"] == pytest.approx(0.2)
+    assert loss["time_to_resume_s"] == pytest.approx(0.8)
+    assert loss["detection_delay_s"] == pytest.approx(0.2)
+    [plain] = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),))     # without `located`: the status
+    assert plain["time_to_reacquire_s"] == pytest.approx(0.8)
+    [blind] = tracking_losses(t, absent, status, occlusions=((2.0, 4.0),), tracks=False, located=located)
+    assert blind["time_to_resume_s"] == "n/a"
+
+
 def test_a_drift_loss_has_its_own_cause_and_open_loop_reacquires_nothing():
     t = _timeline()
     absent = (t >= 6.0) & (t < 6.5)
@@ -91,6 +108,7 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
                 "hold_along_mm": hold, "hold_along_max_mm": abs(hold) + 0.1, "overshoot_mm": 0.0, "in_beam_pct": 99.0,
                 "in_beam_outside_search_pct": 100.0, "search_pct": 2.0, "estimate_rms_mm": 0.2,
                 "reacquire_s": "n/a" if estimator == "open_loop" else 0.3,
+                "resume_s": "n/a" if estimator == "open_loop" else 0.3 + abs(hold),
                 "elevation_1s_mm": "n/a" if estimator == "open_loop" else abs(hold) / 2, "drift_losses": 0,
                 "limit_violations": 0,
                 "wall_s": 1.0}
@@ -104,6 +122,7 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
     header = next(line for line in text.splitlines() if line.startswith("| estimator | runs |"))
     column = header.split(" | ").index("elevation_1s_mm (max)")
     assert summary[0].split(" | ")[column] == "0.15"                  # the worst elevation 1 s after, fused
+    assert summary[0].split(" | ")[header.split(" | ").index("resume_s (max)")] == "0.60"   # the slowest resumption
     assert "| open_loop |" in text and "n/a" in text
 
 
