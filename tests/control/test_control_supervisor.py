@@ -264,6 +264,7 @@ def test_a_search_ends_on_a_tracked_tip_only_with_a_quarter_of_the_budget_left(s
     seen = estimate(1.1, kinematic_tip(0.02), confirmed_depth=0.02 - spent * budget)
     sup.step(1.1, stages(needle=0.02), seen)
     assert (sup.mode is Mode.INSERT) is resumes
+    assert sup.located(seen)    # re-acquired whatever the budget: the metrics time the two apart
 
 
 def _sightings(sup, t, at, start, back, to=None, config=CFG, n=STUCK_SIGHTINGS):

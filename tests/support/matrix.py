@@ -161,9 +161,10 @@ ROWS = (
         trust_slack=3e-4,
         detection="progress: the observations stop moving with the needle (NO_PROGRESS), blind-advance budget "
                   "(1 mm) -> TRACKING_LOST",
-        reaction="needle brakes and holds, the probe stops on the held point; the needle withdraws 3.5 mm under "
-                 "the held probe (STUCK_CHECK): the point does not come back with it -> TIP_UNCONFIRMED, "
-                 "fault -> quick stop"),
+        reaction="needle brakes and holds, the probe stops over the held point (in elevation where the estimate "
+                 "had the tip, if it was lost well inside the slice); the needle withdraws up to blind_advance_max "
+                 "(3 mm) plus 0.5 mm under the held probe (STUCK_CHECK): the point does not come back with it -> "
+                 "TIP_UNCONFIRMED, fault -> quick stop"),
     Row("shaft-crossing false lock (out-of-plane, probe at its limit)", "tracker_shaft_crossing",
         ("TIP_UNREACHABLE", "TIP_UNCONFIRMED"), length=14.0,
         duration=16.0, template="false_lock", trust=True, extra="[control.supervisor]\nsearch_timeout = 1.5\n",
