@@ -188,7 +188,9 @@ def _markdown(keys, rows) -> list[str]:
 
 
 def _combine(values, how: str):
-    if values and all(v == "n/a" for v in values):
+    present = [v for v in values if v is not None]
+    if present and all(v == "n/a" for v in present):
+        # open loop: a run whose every loss was drift (no occlusion to time) has none, the others n/a
         return "n/a"
     values = [v for v in values if isinstance(v, (int, float))]
     if not values:

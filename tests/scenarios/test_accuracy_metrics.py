@@ -113,6 +113,7 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
                 "limit_violations": 0,
                 "wall_s": 1.0}
     rows = [row("a", "fused", 0.1), row("a", "open_loop", -0.5), row("b", "fused", -0.3), row("b", "open_loop", 0.7)]
+    rows[-1] |= {"reacquire_s": None, "resume_s": None}      # no occlusion to time: its losses were drift
     text = table(rows)
     assert "### a" in text and "### b" in text and "### over the suite" in text
     summary = [line for line in text.splitlines() if line.startswith("| fused | 2 |")]
@@ -123,6 +124,7 @@ def test_suite_table_has_one_table_per_scenario_and_a_summary():
     column = header.split(" | ").index("elevation_1s_mm (max)")
     assert summary[0].split(" | ")[column] == "0.15"                  # the worst elevation 1 s after, fused
     assert summary[0].split(" | ")[header.split(" | ").index("resume_s (max)")] == "0.60"   # the slowest resumption
+    assert blind[0].split(" | ")[header.split(" | ").index("reacquire_s (max)")] == "n/a"
     assert "| open_loop |" in text and "n/a" in text
 
 
