@@ -42,7 +42,7 @@ class PlanStep:
     # the estimator tracks the tip, tightly (Supervisor.located), whatever the mode: the estimate's
     # status reads SEARCHING for as long as the search goes on, which can outlast the re-acquisition
     # (a search ends only with blind-advance budget left to spend)
-    located: bool = False
+    located: bool
 
 
 class ControlLoop:
