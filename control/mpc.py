@@ -72,9 +72,9 @@ class MPCProblem:
     contact_z: float              # probe face depth in W
     # the probe holds where the plan starts instead of following the tip (a stuck-tip check,
     # control/supervisor.py: the needle withdraws under a probe that stands still), in elevation at
-    # hold_elevation (W, m) where that is given
+    # probe_hold_elevation (W, m) where that is given
     probe_holds: bool = False
-    hold_elevation: Optional[float] = None
+    probe_hold_elevation: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ class NeedleProbeMPC:
         v0, slack = float(problem.velocity[NEEDLE]), self.amax[NEEDLE] * self.cfg.dt * np.arange(1, self.horizon + 1)
         v_lo = np.minimum(lo, v0 + slack)   # a needle faster than allowed must only brake at full rate
         v_hi = np.maximum(hi, v0 - slack)
-        hold_y = problem.position[2] + self.home[1] if problem.hold_elevation is None else problem.hold_elevation
+        hold_y = problem.position[2] + self.home[1] if problem.probe_hold_elevation is None else problem.probe_hold_elevation
         return np.concatenate([problem.position, problem.velocity, problem.acceleration, problem.tip,
                                [problem.target_depth, problem.overshoot_sign], v_lo, v_hi,
                                offsets.T.reshape(-1), [problem.contact_z, float(problem.probe_holds), hold_y]]).astype(float)

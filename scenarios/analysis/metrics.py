@@ -74,7 +74,7 @@ def tracking_losses(t, absent, status, occlusions=(), tracks: bool = True, modes
         occluder = next(((a, b) for a, b in occlusions if a <= t_start + 1e-9 and t_start < b + 1e-9), None)
         in_beam_again = float(t[end]) if end < len(t) else None
         visible_again = in_beam_again if occluder is None else float(occluder[1])
-        detected = next((t[i] for i in range(start, len(t)) if status[i] != "tracking"), None)
+        detected = next((t[i] for i in range(start, len(t)) if not tracking[i]), None)
 
         def first_after(moment, flags):
             if moment is None:

@@ -145,7 +145,7 @@ def test_a_holding_probe_stands_still_laterally_and_goes_to_the_hold_elevation()
     plan = lambda **hold: MPC.solve(0.0, MPCProblem(start, np.zeros(4), np.zeros(4), tip + np.array([2e-3, 1e-3, 0.0]),
                                                     0.015, -1.0, MODE_BOUNDS["retract"], np.zeros((N, 2)),
                                                     CFG.supervisor.probe_contact_z, probe_holds=True, **hold))
-    held, moved = plan(), plan(hold_elevation=tip[1] + 0.4e-3)
+    held, moved = plan(), plan(probe_hold_elevation=tip[1] + 0.4e-3)
     assert held.success and moved.success
     for result in (held, moved):
         assert np.abs(result.positions[:, 1] - start[1]).max() < 1e-5        # lateral: stays
