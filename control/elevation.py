@@ -71,9 +71,13 @@ class ElevationConfig(StrictModel):
 class EchoSample:
     t: float          # acquisition time, s
     probe_y: float    # probe elevation (imaging plane) in W, m
-    travel: float     # how far along the axis the tip has cut (encoder, lag, and what the image shows), m
+    travel: float     # how far along the axis the tip has cut (the lag model's; control/stick.py adds the
+                      # deficit the image shows before a fit), m
     echo: float       # echo contrast, grey levels
-    travel_variance: float = 0.0   # of `travel`, from the tracker's noise, m^2
+    travel_variance: float = 0.0   # of `travel`, m^2
+    seen: float = math.nan         # the travel the image shows (the lag model's plus the box's along-path
+                                   # offset), m; NaN where the image does not see along the axis
+    seen_sigma: float = 0.0        # the box's noise along the axis, m
 
 
 @dataclass(frozen=True)

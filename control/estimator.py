@@ -80,6 +80,7 @@ from needle.control.encoder_history import EncoderHistory, EncoderSample
 from needle.control.kinematics import AxialLag, ImagingModel, NeedleModel
 from needle.control.scatter import InnovationScatter
 from needle.control.slip import detect_slip
+from needle.control.stick import deficit_posterior
 from needle.control.plausibility import (IMAGE_FIXED_WINDOW, MIN_IN_IMAGE, ProgressReference, Rejection, Sighting,
                                          TipRegion, fixed_in_image, out_of_plane)
 
@@ -562,31 +563,39 @@ class TipEstimator:
 
     def _echo_sample(self, obs: TipObservation, state: _FilterState, z_rest: np.ndarray, R: np.ndarray,
                      depth: float, lag: float, offset: Optional[float]) -> tuple:
-        """The observation's echo at the probe's elevation, with how far the tip has cut along the axis
-        (control/elevation.py, fit_elevation): the lag model's travel plus the along-path offset, the
-        box's offset from the track's reference (the offset of a tip that moves with the needle)
-        shrunk by how far a sticking tip falls behind (a deficit uniform up to
-        plausibility.slip_allowance) against the box's noise (the measured scatter, unfloored: the
-        shipped tracker is sub-pixel; or the configured R before any is measured; seen across the
-        axis's in-plane share it grows by 1 / |d_xz|^2). A precise tracker shows each stick; a noisy
-        one leaves the encoder's travel (so the fit is not smeared by its noise), and the fix's
-        variance takes what is left of the noise."""
+        """The observation's echo at the probe's elevation, with the lag model's travel of the tip and
+        the travel the box shows (that plus its along-path offset), with the box's noise along the
+        axis: the measured scatter (unfloored: the shipped tracker is sub-pixel), or the configured R
+        before any is measured, seen across the axis's in-plane share (it grows by 1 / |d_xz|).
+        control/stick.py turns the two into the tip's own travel over the window before a fit."""
         echo = float(getattr(obs, "echo", float("nan")))
         if not np.isfinite(echo):
             return ()
+        kinematic = float(depth - lag)
         if offset is None:
-            return (EchoSample(obs.t_acquired, float(z_rest[1]), float(depth - lag), echo),)
-        centre = offset if state.reference.offset is None else state.reference.offset
+            return (EchoSample(obs.t_acquired, float(z_rest[1]), kinematic, echo),)
         rows = [0, 2]
         u = self._axis_in_image
         measured = state.scatter.along(u)
         in_image = float(u @ R[np.ix_(rows, rows)] @ u) if measured is None else \
             measured / max(obs.confidence, 1e-3) ** 2
-        noise = in_image / self._axis_in_image_norm ** 2
-        deficit = self.pcfg.slip_allowance ** 2 / 12.0
-        weight = deficit / (deficit + noise) if deficit > 0.0 else 0.0
-        travel = depth - lag + centre + weight * (offset - centre)
-        return (EchoSample(obs.t_acquired, float(z_rest[1]), float(travel), echo, weight * noise),)
+        sigma = float(np.sqrt(in_image)) / self._axis_in_image_norm
+        return (EchoSample(obs.t_acquired, float(z_rest[1]), kinematic, echo, seen=kinematic + float(offset),
+                           seen_sigma=sigma),)
+
+    def _stick_travel(self, echoes: tuple) -> tuple:
+        """The window's samples with the tip's own travel: the lag model's less the stick-slip deficit
+        the boxes show (control/stick.py). A tip that sticks while the needle advances stays at one
+        elevation, and moving its samples by the lag model's travel would put the fix ahead of it by
+        the axis's elevation share of what the tissue held back."""
+        seen = np.array([e.seen for e in echoes], float)
+        if len(echoes) < 2 or not np.isfinite(seen).all():
+            return echoes
+        kinematic = np.array([e.travel for e in echoes], float)
+        deficit, variance = deficit_posterior(kinematic, seen, np.array([e.seen_sigma for e in echoes]),
+                                              self.pcfg.slip_allowance)
+        return tuple(replace(e, travel=float(k - d), travel_variance=float(v))
+                     for e, k, d, v in zip(echoes, kinematic, deficit, variance))
 
     def _elevation(self, state: _FilterState, echoes: tuple, depth: float) -> dict:
         """The elevation fix of the window (or None) and what follows from it: the curvature prior, the
@@ -600,7 +609,7 @@ class TipEstimator:
             curvature = prior_curvature(peak, self.imaging.slice_thickness / 2.0)
         # the tip's elevation moves with the insertion along the calibrated axis and with the drift
         rate = float(self.needle.direction[1]) + state.drift
-        fix = None if curvature is None else fit_elevation(echoes, curvature, rate, cfg)
+        fix = None if curvature is None else fit_elevation(self._stick_travel(echoes), curvature, rate, cfg)
         fixes, drift = keep_recent(state.drift_fixes, depth, cfg), state.drift
         if fix is not None:
             curvature = follow_curvature(curvature, fix, cfg)

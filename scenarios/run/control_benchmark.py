@@ -1,7 +1,7 @@
 """needle bench control: how long the control layer takes per step.
 
 A closed-loop insertion against an ideal plant (the stages are where their setpoints say) with a
-bending needle and the simulated tracker, timed part by part: the estimator (observation update
+bending needle and the simulated tracker (with the tip's echo), timed part by part: the estimator (observation update
 and estimate query), the MPC solve at the configured horizon, the ruckig update, the safety checks,
 and the whole control work of one frame (plan + the drive cycles until the next frame), against
 the 33 ms frame period. Targets (not tests): MPC p99 <= 2 ms, estimator update <= 0.2 ms.
@@ -93,8 +93,11 @@ def run(args: argparse.Namespace) -> dict:
         return result
 
     loop.mpc.solve = timed_solve
+    # with the tip's echo, as the shipped tracker gives it: the update then times the elevation fit
+    # and the stick-slip smoother of its samples (control/stick.py) as a run does
     tracker = SimulatedTracker(SimulatedTrackerConfig(latency=0.03, latency_jitter=0.01, dropout_probability=0.05,
-                                                      outlier_probability=0.02), loop.estimator.imaging,
+                                                      outlier_probability=0.02, echo_peak=200.0),
+                               loop.estimator.imaging,
                                seed=int(getattr(args, "seed", 0)))
     needle = loop.supervisor.needle
     bend = np.array([1.0e-3, 0.0, -0.5e-3])

@@ -91,9 +91,10 @@ def _crossing_config():
 def test_a_tip_that_sticks_while_a_crossing_needle_advances_keeps_its_elevation(plant_cls):
     """A needle crossing the plane whose tip the tissue holds until the needle is 0.8 mm ahead, then
     lets go: the tip moves in elevation in steps of 0.7 mm. The echo's samples are moved to the
-    newest one by the travel the image shows, not the encoder's alone, so the elevation fix stays on
-    the held tip instead of running ahead of it with the needle (by up to 0.7 mm: p90 0.76 mm with
-    the encoder's travel, 0.41 mm with the image's)."""
+    newest one by the tip's own travel, the lag model's less the deficit the boxes show over the
+    window (control/stick.py), so the elevation fix stays on the held tip instead of running ahead
+    of it with the needle (p90 0.76 mm with the encoder's travel, 0.41 mm with each box's offset
+    shrunk towards it, 0.24 mm smoothed)."""
 
     class StickingPlant(plant_cls):
         def offset(self):
@@ -101,13 +102,22 @@ def test_a_tip_that_sticks_while_a_crossing_needle_advances_keeps_its_elevation(
 
     precise = SimulatedTrackerConfig(echo_peak=200.0, pixel_sigma=0.3)   # about the shipped tracker's scatter
     records = follow_estimate(StickingPlant, 4.0, precise, speed=0.001, config=_crossing_config())
-    assert np.percentile(elevation_errors(records, after=2.0), 90) < 0.55e-3
+    assert np.percentile(elevation_errors(records, after=2.0), 90) < 0.35e-3
+
+
+def test_a_tip_that_cuts_smoothly_is_not_lost_to_the_stick_model(plant_cls):
+    """The same crossing needle in a tissue that never holds the tip: the smoother reads the steady
+    cut as many small slips and costs a little (p90 0.09 mm, against 0.04 mm with each box shrunk
+    towards the encoder's travel), well inside the slice."""
+    precise = SimulatedTrackerConfig(echo_peak=200.0, pixel_sigma=0.3)
+    records = follow_estimate(plant_cls, 4.0, precise, speed=0.001, config=_crossing_config())
+    assert np.percentile(elevation_errors(records, after=2.0), 90) < 0.15e-3
 
 
 def test_a_noisy_tracker_leaves_the_encoder_travel_for_a_tip_that_moves_with_the_needle(plant_cls):
     """1.5 px of box noise is about 1 mm along a needle crossing the plane at 60 deg: taken as it is it
-    would smear the echo's samples over the beam (p90 0.9 mm off); weighed against the slips the
-    calibration allows it leaves the encoder's travel, and the fix stays on the tip."""
+    would smear the echo's samples over the beam (p90 0.9 mm off); smoothed under the stick-slip the
+    calibration allows, the deficit hardly moves and the travel stays the encoder's (p90 0.03 mm)."""
     records = follow_estimate(plant_cls, 4.0, ECHO, speed=0.001, config=_crossing_config())
     assert np.percentile(elevation_errors(records, after=2.0), 90) < 0.1e-3
 
