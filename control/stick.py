@@ -12,12 +12,12 @@ Here the window's samples are smoothed together under that model (a hidden Marko
 deficits, forward-backward): each frame either sticks (D grows by the lag model's advance of the
 needle) or slips (D is released to about zero), with the hazard of a tissue whose releases are
 spread uniformly up to the calibrated slip allowance (`plausibility.slip_allowance`, 1.5 times the
-deficit the calibration insertion measured, 0.5 mm at least). The image gives y_i = c - D_i + noise,
-with c (the offset of a tip with no deficit: bending and calibration errors) constant over the
-window and found by expectation-maximisation. The result is the deficit of every sample, posterior
-mean and variance. A precise tracker shows each stick and each slip; a noisy one leaves the model's
-expectation, a travel that follows the encoder's; no deficit allowed (allowance 0) leaves the
-encoder's travel. A tip that cuts smoothly reads as one that slips often by little: a second,
+deficit the calibration insertion measured, never below the 0.5 mm default). The image gives
+y_i = c - D_i + noise, with c (the offset of a tip with no deficit: bending and calibration errors)
+constant over the window and found by expectation-maximisation. The result is the deficit of every
+sample, posterior mean and variance. A precise tracker shows each stick and each slip; a noisy one
+leaves the model's expectation, a travel that follows the encoder's; no deficit allowed (allowance 0)
+leaves the encoder's travel. A tip that cuts smoothly reads as one that slips often by little: a second,
 smoothly cutting regime in the chain served such tissue better but, on the development seeds' stick-
 slip, took the sticks for cutting (elevation RMS 0.131 -> 0.147 mm), so the chain has none.
 """
