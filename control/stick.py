@@ -61,61 +61,55 @@ def deficit_posterior(kinematic, seen, sigma, allowance: float) -> tuple[np.ndar
 
 @lru_cache(maxsize=512)
 def _step(advance: float, allowance: float) -> np.ndarray:
-    """One step's transitions, cached: the window slides one frame at a time, so all but the newest
-    step of a window were built for the frame before."""
+    """One step's transitions (BINS, BINS, row-stochastic), cached: the window slides one frame at a
+    time, so all but the newest step of a window were built for the frame before."""
     grid = np.linspace(0.0, GRID_REACH * allowance, BINS)
-    T = _blurred(_sticking(np.array([advance]), grid, allowance))[0]
+    T = _blurred(_sticking(advance, grid, allowance))
     T.flags.writeable = False
     return T
 
 
-def _sticking(advance: np.ndarray, grid: np.ndarray, allowance: float) -> np.ndarray:
-    """Stick (the deficit grows by the advance) or release (to about zero), per step."""
-    steps, bins = len(advance), len(grid)
+def _sticking(advance: float, grid: np.ndarray, allowance: float) -> np.ndarray:
+    """Stick (the deficit grows by the advance) or release (to about zero)."""
     h = grid[1] - grid[0]
-    if steps == 0:
-        return np.zeros((0, bins, bins))
-    d = advance[:, None]
-    forward = np.maximum(d, 0.0)
+    forward = max(advance, 0.0)
     # a release comes at a deficit spread uniformly up to the allowance: of those not yet released at
     # D, the share that goes within the next `forward` of advance
-    hazard = np.clip(forward / np.maximum(allowance - grid[None, :], h), HAZARD_FLOOR, 1.0)
-    hazard = np.where(grid[None, :] >= allowance, 1.0, hazard)
-    hazard = np.where(forward > 0.0, hazard, 0.0)       # a held or withdrawn needle pulls nothing loose
-    target = np.clip(grid[None, :] + d, 0.0, None)      # withdrawal takes the tip back at once
+    hazard = np.clip(forward / np.maximum(allowance - grid, h), HAZARD_FLOOR, 1.0)
+    hazard = np.where(grid >= allowance, 1.0, hazard)
+    if forward <= 0.0:
+        hazard = np.zeros_like(grid)                     # a held or withdrawn needle pulls nothing loose
+    target = np.clip(grid + advance, 0.0, None)          # withdrawal takes the tip back at once
     hazard = np.where(target > grid[-1], 1.0, hazard)
     T = _moved(target, 1.0 - hazard, grid)
-    T[:, :, 0] += hazard * RELEASE[0]
-    T[:, :, 1] += hazard * RELEASE[1]
+    T[:, 0] += hazard * RELEASE[0]
+    T[:, 1] += hazard * RELEASE[1]
     return T
 
 
 def _moved(target: np.ndarray, share: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Transitions (steps, BINS, BINS) that move `share` of each bin's mass to the deficit `target`
-    (steps, BINS), split between the two grid bins around it."""
-    steps, bins = target.shape
-    h = grid[1] - grid[0]
-    position = np.minimum(target, grid[-1]) / h
+    """Transitions (BINS, BINS) that move `share` of each bin's mass to the deficit `target` (per
+    bin), split between the two grid bins around it."""
+    bins = len(grid)
+    position = np.minimum(target, grid[-1]) / (grid[1] - grid[0])
     low = np.minimum(np.floor(position).astype(int), bins - 1)
     high = np.minimum(low + 1, bins - 1)
-    frac = (position - low).ravel()
-    step_index = np.repeat(np.arange(steps), bins)
-    from_index = np.tile(np.arange(bins), steps)
-    share = share.ravel()
-    T = np.zeros((steps, bins, bins))
-    np.add.at(T, (step_index, from_index, low.ravel()), share * (1.0 - frac))
-    np.add.at(T, (step_index, from_index, high.ravel()), share * frac)
+    frac = position - low
+    rows = np.arange(bins)
+    T = np.zeros((bins, bins))
+    np.add.at(T, (rows, low), share * (1.0 - frac))
+    np.add.at(T, (rows, high), share * frac)
     return T
 
 
 def _blurred(T: np.ndarray) -> np.ndarray:
     """Spread MISMATCH of each transition to the neighbouring bins (model error), rows re-normalised."""
     spread = (1.0 - MISMATCH) * T
-    spread[:, :, 1:] += 0.5 * MISMATCH * T[:, :, :-1]
-    spread[:, :, :-1] += 0.5 * MISMATCH * T[:, :, 1:]
-    spread[:, :, 0] += 0.5 * MISMATCH * T[:, :, 0]       # what would fall off the grid stays at its edges
-    spread[:, :, -1] += 0.5 * MISMATCH * T[:, :, -1]
-    return spread / spread.sum(axis=2, keepdims=True)
+    spread[:, 1:] += 0.5 * MISMATCH * T[:, :-1]
+    spread[:, :-1] += 0.5 * MISMATCH * T[:, 1:]
+    spread[:, 0] += 0.5 * MISMATCH * T[:, 0]       # what would fall off the grid stays at its edges
+    spread[:, -1] += 0.5 * MISMATCH * T[:, -1]
+    return spread / spread.sum(axis=1, keepdims=True)
 
 
 def _forward_backward(likelihood: np.ndarray, T: np.ndarray) -> np.ndarray:
